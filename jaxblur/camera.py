@@ -12,6 +12,8 @@ differentiable in every parameter (points, intrinsics, distortion, pose).
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -128,19 +130,22 @@ def _undistort_newton(dist, xd, max_steps: int, tol: float):
     return x, ok
 
 
-@jax.custom_jvp
+# max_steps and tol are static configuration, not differentiable inputs.
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2, 3))
 def _undistort(dist, xd, max_steps, tol):
     return _undistort_newton(dist, xd, max_steps, tol)
 
 
 @_undistort.defjvp
-def _undistort_jvp(primals, tangents):
+def _undistort_jvp(max_steps, tol, primals, tangents):
     # Implicit function theorem on distort(dist, x) = xd:
     #   J_x dx + J_dist d(dist) = d(xd)  ⇒  dx = J_x⁻¹ (d(xd) − J_dist d(dist)).
-    # Exact for the converged solution; no derivative through the Newton iterations.
-    dist, xd, max_steps, tol = primals
-    ddist, dxd, _, _ = tangents
-    x, ok = _undistort_newton(dist, xd, max_steps, tol)
+    # Exact for the converged solution; no derivative through the Newton iterations. The
+    # solution is taken from `_undistort` itself (not the Newton loop) so that second
+    # derivatives go through this rule again: reverse mode cannot cross a while_loop.
+    dist, xd = primals
+    ddist, dxd = tangents
+    x, ok = _undistort(dist, xd, max_steps, tol)
     _, jd = jax.jvp(lambda d: distort(d, x), (dist,), (ddist,))
     dx = _solve2(distortion_jacobian(dist, x), dxd - jd)
     return (x, ok), (dx, np.zeros(ok.shape, dtype=jax.dtypes.float0))
@@ -166,7 +171,7 @@ def undistort(
     if tol is None:
         tol = 1e-14 if xd.dtype == jnp.float64 else 1e-6
     shape = xd.shape
-    x, ok = _undistort(dist, xd.reshape(-1, 2), max_steps, tol)
+    x, ok = _undistort(dist, xd.reshape(-1, 2), int(max_steps), float(tol))
     return x.reshape(shape), ok.reshape(shape[:-1])
 
 
@@ -195,7 +200,9 @@ class Camera(eqx.Module):
         self.skew = jnp.asarray(skew, f)
         self.dist = jnp.zeros(5, f) if dist is None else _as_dist5(dist)
         self.R = jnp.eye(3, dtype=f) if R is None else jnp.asarray(R, f)
-        self.t = jnp.zeros(3, f) if t is None else jnp.asarray(t, f).reshape(3)
+        self.t = jnp.zeros(3, f) if t is None else jnp.asarray(t, f).reshape(-1)
+        if self.t.shape != (3,):
+            raise ValueError(f"`t` must have 3 entries, got shape {jnp.shape(t)}")
         if self.R.shape != (3, 3):
             raise ValueError(f"`R` must be a 3×3 rotation matrix, got shape {self.R.shape}")
 
@@ -391,19 +398,21 @@ class StereoRig(eqx.Module):
 
         Linear (DLT) triangulation on the undistorted rays, as ``cv2.triangulatePoints`` on
         undistorted points, then Gauss–Newton steps on the reprojection error in both
-        images (through the full distortion model). Exact for noise-free points.
+        images (through the full distortion model). Exact for noise-free points. A pair
+        in which either pixel cannot be undistorted (see `undistort`) gives NaN.
         """
         uv_left = _check_last(uv_left, 2, "uv_left")
         uv_right = _check_last(uv_right, 2, "uv_right")
         if uv_left.shape != uv_right.shape:
             raise ValueError(
-                f"`uv_left` {tuple(uv_left.shape)} and `uv_right` {tuple(uv_right.shape)} must match"
+                f"`uv_left` {tuple(uv_left.shape)} and `uv_right` {tuple(uv_right.shape)} "
+                "must match"
             )
         shape = uv_left.shape[:-1]
         ul = uv_left.reshape(-1, 2)
         ur = uv_right.reshape(-1, 2)
-        xl, _ = self.left.undistort_pixels(ul)
-        xr, _ = self.right.undistort_pixels(ur)
+        xl, ok_l = self.left.undistort_pixels(ul)
+        xr, ok_r = self.right.undistort_pixels(ur)
         P1 = jnp.concatenate([self.left.R, self.left.t[:, None]], axis=1)
         P2 = jnp.concatenate([self.right.R, self.right.t[:, None]], axis=1)
 
@@ -439,4 +448,7 @@ class StereoRig(eqx.Module):
             return Xo
 
         X = jax.vmap(gn)(X, ul, ur)
+        # A pixel whose ray could not be recovered (beyond the distortion fold) has no
+        # meaningful point: NaN, never a plausible-looking number.
+        X = jnp.where((ok_l & ok_r)[:, None], X, jnp.nan)
         return X.reshape(*shape, 3)

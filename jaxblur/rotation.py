@@ -57,7 +57,9 @@ def matrix_to_euler(R: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3
     At gimbal lock (|ry| = π/2) only rx − rz (or rx + rz) is defined; rz is then set to 0.
     """
     R = jnp.asarray(R)
-    cy = jnp.hypot(R[..., 2, 1], R[..., 2, 2])
+    cy2 = R[..., 2, 1] ** 2 + R[..., 2, 2] ** 2
+    # hypot's gradient is NaN at (0, 0), i.e. at gimbal lock; keep sqrt off 0.
+    cy = jnp.where(cy2 > 0, jnp.sqrt(jnp.where(cy2 > 0, cy2, 1.0)), 0.0)
     ry = jnp.arctan2(-R[..., 2, 0], cy)
     locked = cy < 1e-12
     # Away from the lock: rx from the last row, rz from the first column.
@@ -71,12 +73,17 @@ def matrix_to_euler(R: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3
 
 
 def _theta_terms(theta2):
-    """sin θ/θ, (1 − cos θ)/θ² from θ², with Taylor series near 0 (NaN-safe shim)."""
+    """sin θ/θ and (1 − cos θ)/θ² from θ², with Taylor series near 0 (NaN-safe shim).
+
+    The second is written 2 sin²(θ/2)/θ²: 1 − cos θ cancels catastrophically for small θ
+    (relative error 1e-8 at θ = 1e-4), which would also spoil its derivative.
+    """
     small = theta2 < 1e-8
     t2 = jnp.where(small, 1.0, theta2)
     t = jnp.sqrt(t2)
+    half = jnp.sin(0.5 * t) / (0.5 * t)
     a = jnp.where(small, 1.0 - theta2 / 6.0, jnp.sin(t) / t)
-    b = jnp.where(small, 0.5 - theta2 / 24.0, (1.0 - jnp.cos(t)) / t2)
+    b = jnp.where(small, 0.5 - theta2 / 24.0, 0.5 * half * half)
     return a, b
 
 
@@ -90,10 +97,15 @@ def rodrigues_to_matrix(rvec: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*ba
 
 
 def matrix_to_rodrigues(R: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3"]:
-    """Rodrigues vector of a rotation matrix (the log map), as `cv2.Rodrigues`.
+    """Rodrigues vector of a rotation matrix (the log map), as `cv2.Rodrigues`, θ in [0, π].
 
-    Three regimes, chosen per element: near 0 a series (NaN-free gradient), generic
-    θ/(2 sin θ)·vee(R − Rᵀ), and near π the axis from the symmetric part.
+    Two regimes, chosen per element. With sin θ · n = vee(R − Rᵀ)/2 and cos θ = (tr R − 1)/2:
+    for cos θ > −0.9, r = θ / sin θ · vee(R − Rᵀ)/2 (a series near θ = 0, NaN-free in value
+    and gradient); nearer π, where sin θ → 0 makes that division lose the axis, the axis
+    comes from the symmetric part (R + Rᵀ)/2 − cos θ · I = (1 − cos θ) n nᵀ. At exactly π
+    both r and −r are the same rotation; the sign is then that of the largest axis component.
+
+    Unlike `cv2.Rodrigues`, which returns 0 for any θ below 1e-5, small angles are exact.
     """
     R = jnp.asarray(R)
     s = 0.5 * jnp.stack(
@@ -103,21 +115,38 @@ def matrix_to_rodrigues(R: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, "*bat
     c = 0.5 * (jnp.trace(R, axis1=-2, axis2=-1) - 1.0)  # cos θ
     s2 = jnp.sum(s * s, axis=-1)
     small_s = s2 < 1e-12
-    sn = jnp.sqrt(jnp.where(small_s, 1.0, s2))
-    theta = jnp.arctan2(jnp.where(small_s, 0.0, sn), c)
-    # generic: θ / sin θ; near zero: 1 + θ²/6 with θ² ≈ s2
-    factor = jnp.where(small_s, 1.0 + s2 / 6.0, theta / sn)
+    sn_safe = jnp.sqrt(jnp.where(small_s, 1.0, s2))
+    # |sin θ| for θ itself: exact down to 0 (near π, sin θ = 1e-9 must still count), with
+    # sqrt kept off exactly 0 so that its gradient stays finite there.
+    pos = s2 > 0
+    sn = jnp.where(pos, jnp.sqrt(jnp.where(pos, s2, 1.0)), 0.0)
+    theta = jnp.arctan2(sn, c)
+    near_pi = c < -0.9
+    # generic: θ / sin θ. Near zero, the series of atan2(|s|, c) / |s| = atan(q) / (q c) with
+    # q = |s| / c: (1 − q²/3) / c. It keeps the dependence on c, so that derivatives off the
+    # rotation manifold (as finite differences and second-order checks take) agree with the
+    # generic branch; on it, c = √(1 − s2) and this is 1 + θ²/6. Near π the value is unused
+    # but must stay finite (a NaN in an unused jnp.where branch still poisons the gradient).
+    generic_ok = (~small_s) & (~near_pi)
+    c_safe = jnp.where(c > 0.5, c, 1.0)
+    series = (1.0 - s2 / (3.0 * c_safe * c_safe)) / c_safe
+    factor = jnp.where(generic_ok, theta / jnp.where(generic_ok, sn_safe, 1.0), series)
     v_generic = factor[..., None] * s
-    # near π: R + Rᵀ − 2c·I ... (1 − c) n nᵀ = (R + Rᵀ)/2 − c I
-    B = 0.5 * (R + jnp.swapaxes(R, -1, -2)) - c[..., None, None] * jnp.eye(3, dtype=R.dtype)
+    # near π: B = (R + Rᵀ)/2 − c I = (1 − c) n nᵀ; its largest diagonal entry gives a
+    # well-conditioned column (1 − c) n_k n.
+    # Elsewhere it runs on a stand-in, diag(1, −1, −1) (π about X), so it stays finite.
+    stand_in = jnp.diag(jnp.array([1.0, -1.0, -1.0], dtype=R.dtype))
+    Rc = jnp.where(near_pi[..., None, None], R, stand_in)
+    cc = jnp.where(near_pi, c, -1.0)
+    B = 0.5 * (Rc + jnp.swapaxes(Rc, -1, -2)) - cc[..., None, None] * jnp.eye(3, dtype=R.dtype)
     diag = jnp.diagonal(B, axis1=-2, axis2=-1)
     k = jnp.argmax(diag, axis=-1)
     col = jnp.take_along_axis(B, k[..., None, None], axis=-1)[..., 0]
     dk = jnp.take_along_axis(diag, k[..., None], axis=-1)[..., 0]
-    n = col / jnp.sqrt(jnp.where(dk > 0, dk, 1.0) * jnp.where(1 - c > 0, 1 - c, 1.0))[..., None]
-    # choose the sign of n so that it agrees with sin θ · n where that is measurable
-    sign = jnp.where(jnp.sum(n * s, axis=-1) < 0, -1.0, 1.0)
-    theta_pi = jnp.arctan2(sn, c)
-    v_pi = (sign * theta_pi)[..., None] * n
-    near_pi = (c < -0.99) & (s2 < 1e-6)
+    n = col / jnp.sqrt(jnp.maximum(dk, 1e-300) * (1.0 - cc))[..., None]
+    # n has the sign of its k-th component; flip it to agree with sin θ · n where that is
+    # measurable (it is the direction of rotation for θ < π).
+    ss = jnp.where(near_pi[..., None], s, 0.0)
+    sign = jnp.where(jnp.sum(n * ss, axis=-1) < 0, -1.0, 1.0)
+    v_pi = (sign * theta)[..., None] * n
     return jnp.where(near_pi[..., None], v_pi, v_generic)

@@ -1,0 +1,270 @@
+"""The capture folder contract, calibration files and results: round trips and every error."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from helpers import canonical_opencv, canonical_rig
+
+import jaxblur
+from jaxblur.io import (
+    CaptureError,
+    load_calibration,
+    load_capture,
+    save_calibration,
+    write_capture,
+    write_result,
+)
+
+W, H = 64, 48  # small images: the contract, not the size, is under test
+CAPTURE = {
+    "target": {"kind": "dot", "radius_mm": 5.0, "polarity": "bright"},
+    "moments": 8,
+    "targets": [{"left_px": [10.0, 20.0], "right_px": [12.5, 20.0]}],
+}
+
+
+def _small_rig():
+    c = canonical_opencv()
+    return jaxblur.StereoRig.from_opencv(c["K1"], c["D1"], c["K2"], c["D2"], c["R"], c["T"], (W, H))
+
+
+def _images(dtype=np.uint8):
+    rng = np.random.default_rng(0)
+    hi = np.iinfo(dtype).max
+    return (rng.integers(0, hi, (H, W)).astype(dtype), rng.integers(0, hi, (H, W)).astype(dtype))
+
+
+@pytest.fixture
+def folder(tmp_path):
+    left, right = _images()
+    return write_capture(tmp_path / "cap", _small_rig(), left, right, CAPTURE)
+
+
+def _assert_same_rig(a, b):
+    for ca, cb in zip(a.cameras, b.cameras, strict=True):
+        for name in ("K", "dist", "R", "t"):
+            np.testing.assert_allclose(getattr(ca, name), getattr(cb, name), atol=1e-12)
+    assert a.image_size == b.image_size
+
+
+# ---------------------------------------------------------------------------- calibration
+def test_calibration_round_trip_and_opencv_reads_it(tmp_path):
+    rig = canonical_rig()
+    path = tmp_path / "calibration.yaml"
+    save_calibration(path, rig)
+    _assert_same_rig(load_calibration(path), rig)
+    # What OpenCV itself reads from our file is the stereoCalibrate convention.
+    c = canonical_opencv()
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    for key in ("K1", "D1", "K2", "D2", "R", "T"):
+        np.testing.assert_allclose(fs.getNode(key).mat().reshape(np.shape(c[key])), c[key])
+    size = fs.getNode("image_size")
+    assert [int(size.at(i).real()) for i in range(size.size())] == [1920, 1080]
+    fs.release()
+
+
+def test_calibration_from_opencv_written_file(tmp_path):
+    # A file written by plain cv2.FileStorage (image_size as a 2×1 matrix, R as rvec).
+    c = canonical_opencv()
+    path = tmp_path / "calib.yml"
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    for key in ("K1", "D1", "K2", "D2", "T"):
+        fs.write(key, np.asarray(c[key], float))
+    fs.write("R", cv2.Rodrigues(c["R"])[0])
+    fs.write("image_size", np.array([1920, 1080], dtype=np.int32))
+    fs.release()
+    _assert_same_rig(load_calibration(path), canonical_rig())
+
+
+def test_calibration_json(tmp_path):
+    c = canonical_opencv()
+    path = tmp_path / "calibration.json"
+    path.write_text(json.dumps({k: np.asarray(v).tolist() for k, v in c.items()}))
+    _assert_same_rig(jaxblur.load_calibration(path), canonical_rig())
+
+
+def _json_calib(tmp_path, **changes):
+    data = {k: np.asarray(v).tolist() for k, v in canonical_opencv().items()}
+    for k, v in changes.items():
+        if v is None:
+            del data[k]
+        else:
+            data[k] = v
+    path = tmp_path / "calibration.json"
+    path.write_text(json.dumps(data))
+    return path
+
+
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        ({"T": None}, "missing key `T`"),
+        ({"K1": None}, "missing key `K1`"),
+        ({"K2": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]}, "`K2` must be 3×3"),
+        ({"D1": [0.1, 0.2, 0.3]}, "`D1` must be"),
+        ({"T": [1.0, 2.0]}, "`T` must be 3"),
+        ({"R": np.diag([1.0, 1.0, 2.0]).tolist()}, "`R` is not a rotation"),
+        (
+            {"K1": [[1.0, 0.0, 0.0], [0.0, "x", 0.0], [0.0, 0.0, 1.0]]},
+            "`K1` is not a numeric matrix",
+        ),
+        ({"image_size": [1920]}, "`image_size` must be 2"),
+        ({"image_size": [1920, -5]}, "`image_size` must be two positive"),
+        ({"D2": [0.0, 0.0, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0]}, "`D2` has 8 coefficients"),
+    ],
+)
+def test_calibration_errors_name_file_and_key(tmp_path, changes, match):
+    path = _json_calib(tmp_path, **changes)
+    with pytest.raises(CaptureError, match=match) as e:
+        load_calibration(path)
+    assert str(path) in str(e.value)
+
+
+def test_calibration_non_finite_in_yaml(tmp_path):
+    path = tmp_path / "calibration.yaml"
+    save_calibration(path, canonical_rig())
+    text = path.read_text()
+    # Put a NaN into K2's data, as a corrupted or hand-edited file might hold.
+    i = text.index("K2:")
+    j = text.index("data: [", i) + len("data: [")
+    path.write_text(text[:j] + " .nan," + text[text.index(",", j) + 1 :])
+    with pytest.raises(CaptureError, match=r"calibration.yaml: key `K2` has a non-finite"):
+        load_calibration(path)
+
+
+def test_calibration_missing_and_malformed_files(tmp_path):
+    with pytest.raises(CaptureError, match="nope.yaml: calibration file not found"):
+        load_calibration(tmp_path / "nope.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("%YAML:1.0\nK1: [1, 2\n  bad: : :\n")
+    with pytest.raises(CaptureError, match="bad.yaml"):
+        load_calibration(bad)
+    badj = tmp_path / "bad.json"
+    badj.write_text("{not json")
+    with pytest.raises(CaptureError, match="bad.json: not valid JSON"):
+        load_calibration(badj)
+
+
+# ---------------------------------------------------------------------------- capture folder
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_capture_round_trip(tmp_path, dtype):
+    left, right = _images(dtype)
+    write_capture(tmp_path, _small_rig(), left, right, CAPTURE)
+    cap = jaxblur.load_capture(tmp_path)
+    assert cap.bit_depth == (8 if dtype == np.uint8 else 16)
+    assert cap.left.dtype == np.float64 and cap.left.shape == (H, W)
+    np.testing.assert_array_equal(cap.left, left)
+    np.testing.assert_array_equal(cap.right, right)
+    assert (cap.radius_mm, cap.polarity, cap.moments) == (5.0, "bright", 8)
+    assert cap.hints == [((10.0, 20.0), (12.5, 20.0))]
+    assert cap.folder == tmp_path and cap.image_size == (W, H)
+    _assert_same_rig(cap.rig, _small_rig())
+
+
+def test_capture_defaults(folder):
+    (folder / "capture.json").write_text(
+        json.dumps({"target": {"kind": "dot", "radius_mm": 2, "polarity": "dark"}})
+    )
+    cap = load_capture(folder)
+    assert cap.moments == 16 and cap.hints is None and cap.polarity == "dark"
+
+
+@pytest.mark.parametrize(
+    "content, match",
+    [
+        ({"moments": 16}, "`target`"),
+        ({"target": {"kind": "ring", "radius_mm": 5, "polarity": "bright"}}, "`target.kind`"),
+        ({"target": {"kind": "dot", "radius_mm": 0, "polarity": "bright"}}, "`target.radius_mm`"),
+        ({"target": {"kind": "dot", "radius_mm": "5", "polarity": "bright"}}, "`target.radius_mm`"),
+        ({"target": {"kind": "dot", "radius_mm": 5}}, "`target.polarity`"),
+        ({"target": {"kind": "dot", "radius_mm": 5, "polarity": "grey"}}, "`target.polarity`"),
+        ({**CAPTURE, "moments": 0}, "`moments`"),
+        ({**CAPTURE, "moments": 16.0}, "`moments`"),
+        ({**CAPTURE, "targets": {"left_px": [1, 2]}}, "`targets` must be a list"),
+        ({**CAPTURE, "targets": [{"left_px": [1, 2]}]}, r"`targets\[0\].right_px`"),
+        ({**CAPTURE, "targets": [{"left_px": [1, 2], "right_px": [1e4, 2]}]}, "outside"),
+        ([1, 2], "JSON object"),
+    ],
+)
+def test_capture_json_errors(folder, content, match):
+    (folder / "capture.json").write_text(json.dumps(content))
+    with pytest.raises(CaptureError, match=match) as e:
+        load_capture(folder)
+    assert "capture.json" in str(e.value)
+
+
+def test_capture_file_errors(folder, tmp_path):
+    with pytest.raises(CaptureError, match="capture folder not found"):
+        load_capture(tmp_path / "absent")
+    (folder / "capture.json").write_text("{")
+    with pytest.raises(CaptureError, match="capture.json: not valid JSON"):
+        load_capture(folder)
+    (folder / "capture.json").unlink()
+    with pytest.raises(CaptureError, match="capture.json: not found"):
+        load_capture(folder)
+    (folder / "right.png").unlink()
+    with pytest.raises(CaptureError, match="right.png: image not found"):
+        load_capture(folder)
+    (folder / "calibration.yaml").unlink()
+    with pytest.raises(CaptureError, match="calibration.yaml: calibration file not found"):
+        load_capture(folder)
+
+
+def test_capture_image_errors(folder):
+    left, _ = _images()
+    rgb = np.stack([left, left // 2, left], axis=-1)
+    cv2.imwrite(str(folder / "left.png"), rgb)
+    with pytest.raises(CaptureError, match="left.png: must be grayscale"):
+        load_capture(folder)
+    # Gray stored as three identical channels carries nothing invented: accepted.
+    cv2.imwrite(str(folder / "left.png"), np.stack([left] * 3, axis=-1))
+    np.testing.assert_array_equal(load_capture(folder).left, left)
+    cv2.imwrite(str(folder / "left.png"), left[:-2])
+    with pytest.raises(CaptureError, match="left.png .* and right.png .* differ"):
+        load_capture(folder)
+    (folder / "left.png").write_bytes(b"not a png")
+    with pytest.raises(CaptureError, match="left.png: not a readable image"):
+        load_capture(folder)
+
+
+def test_capture_image_size_disagreement_names_both(folder):
+    save_calibration(folder / "calibration.yaml", canonical_rig())  # 1920×1080
+    with pytest.raises(CaptureError, match=r"image_size \[1920, 1080\].*64×48"):
+        load_capture(folder)
+
+
+def test_write_capture_refuses_bad_images(tmp_path):
+    left, right = _images()
+    rig = _small_rig()
+    with pytest.raises(ValueError, match="`left` must be uint8 or uint16"):
+        write_capture(tmp_path, rig, left.astype(float), right, CAPTURE)
+    with pytest.raises(ValueError, match="`right` must be a"):
+        write_capture(tmp_path, rig, left, right[..., None], CAPTURE)
+    with pytest.raises(ValueError, match="image_size"):
+        write_capture(tmp_path, canonical_rig(), left, right, CAPTURE)
+    with pytest.raises(CaptureError, match="`target.polarity`"):
+        write_capture(tmp_path, rig, left, right, {"target": {"kind": "dot", "radius_mm": 1}})
+    assert not any(tmp_path.iterdir()), "nothing is written for an invalid capture"
+
+
+# ---------------------------------------------------------------------------- results
+def test_write_result_atomic_and_plain_json(tmp_path):
+    path = tmp_path / "out" / "result.json"
+    result = {
+        "moments": np.int64(2),
+        "targets": [{"D_mm": np.array([1.0, 2.0, 3.0]), "converged": np.bool_(True), "x": np.nan}],
+    }
+    write_result(path, result)
+    assert json.loads(path.read_text()) == {
+        "moments": 2,
+        "targets": [{"D_mm": [1.0, 2.0, 3.0], "converged": True, "x": None}],
+    }
+    write_result(path, {"moments": 3})  # replaces; no temporary file left behind
+    assert json.loads(path.read_text()) == {"moments": 3}
+    assert [p.name for p in path.parent.iterdir()] == ["result.json"]
+    with pytest.raises(TypeError):
+        write_result(path, {"bad": object()})
+    assert json.loads(path.read_text()) == {"moments": 3}, "a failed write leaves the old file"
+    assert [p.name for p in path.parent.iterdir()] == ["result.json"]
