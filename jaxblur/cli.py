@@ -13,7 +13,7 @@ import sys
 def _build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="jaxblur",
-        description="3D intra-frame motion paths of motion-blurred dots from calibrated stereo pairs.",
+        description="3D intra-frame paths of motion-blurred dots from calibrated stereo pairs.",
     )
     sub = p.add_subparsers(dest="command", required=True)
 

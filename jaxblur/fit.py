@@ -1,0 +1,436 @@
+"""Fitting the SMP model to the observed blurred crops of both cameras.
+
+The least-squares problem: for each camera c and pixel p of its crop,
+    e_cp = w_cp · (I_cp − b_c − a_c · Cov_cp(r, D)),
+where Cov is the mean coverage of eq. 19 (rendered by `render.mean_coverage` with the
+exposure integrated between moments), (r, D) the per-moment poses produced by a linear
+`path.PathModel` from its coefficients, (b_c, a_c) per-camera background and contrast
+(nuisance parameters), and w_cp = 1/σ_c (0 for saturated or masked pixels), σ_c the read
+noise estimated from the crop's border. The "free" path adds a smoothness prior on second
+differences of the moments.
+
+Parameters are scaled before LM (position in pixels at the dot's depth, angles in 0.1 rad,
+gray levels in σ), so that one unit of each moves the image by a comparable amount.
+`optimistix.LevenbergMarquardt` (or `jaxopt.LevenbergMarquardt`) minimises Σ e². Its
+Jacobian comes from `jax.linearize` of the residuals, which goes through the renderer's
+block-structured `custom_jvp`: one vmapped 6-tangent Jacobian per sub-sample pose instead
+of one render per parameter.
+
+Uncertainty: the Fisher information F = JᵀJ of the whitened residuals at the solution; its
+inverse is the Cramér–Rao bound on the parameters, propagated exactly (the path is linear)
+to per-moment covariances of D_i. `FitResult.crlb_mm` is the mean path error that bound
+predicts (E‖e_i‖ for e ~ N(0, Σ), averaged over moments, by a fixed-seed Monte Carlo).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Bool, Float, Int
+
+from .camera import StereoRig
+from .path import PathModel, make_path_model
+from .render import Crop, DotTarget, make_crop, mean_coverage, sample_matrix, substeps_for
+
+__all__ = [
+    "FitConfig",
+    "FitProblem",
+    "FitResult",
+    "estimate_noise",
+    "prepare_problem",
+    "solve",
+    "fit_target",
+    "fit_batch",
+    "stack_problems",
+]
+
+
+class FitConfig(eqx.Module):
+    """Static settings of a fit (all hashable: they select what is compiled).
+
+    path: "poly" (default), "spline" or "free" (see `jaxblur.path`).
+    degree / tilt_degree / knots: the path model's size.
+    smoothness_mm: for path="free", the scale (mm) of the prior on the second
+        difference of D between moments (residual Δ²D / smoothness_mm); 0.05 mm is
+        loose for paths of a few mm over an exposure.
+    substeps: sub-samples per moment for the exposure integration; None picks it from
+        the initial path's blur (≤ 0.5 px between samples, see `render.substeps_for`).
+    solver: "optimistix" (default) or "jaxopt".
+    rtol, atol: LM's Cauchy termination on the scaled parameters.
+    max_steps: LM's step limit; a fit that reaches it is reported as not converged.
+    """
+
+    path: str = eqx.field(static=True, default="poly")
+    degree: int = eqx.field(static=True, default=3)
+    tilt_degree: int = eqx.field(static=True, default=1)
+    knots: int = eqx.field(static=True, default=2)
+    smoothness_mm: float = eqx.field(static=True, default=0.05)
+    substeps: int | None = eqx.field(static=True, default=None)
+    solver: Literal["optimistix", "jaxopt"] = eqx.field(static=True, default="optimistix")
+    rtol: float = eqx.field(static=True, default=1e-7)
+    atol: float = eqx.field(static=True, default=1e-7)
+    max_steps: int = eqx.field(static=True, default=100)
+
+    def __check_init__(self):
+        if self.solver not in ("optimistix", "jaxopt"):
+            raise ValueError(
+                f"`FitConfig(solver={self.solver!r})` must be 'optimistix' or 'jaxopt'"
+            )
+        if self.path not in ("poly", "spline", "free"):
+            raise ValueError(f"`FitConfig(path={self.path!r})` must be 'poly', 'spline' or 'free'")
+        if self.max_steps < 1:
+            raise ValueError(f"`FitConfig(max_steps={self.max_steps})` must be ≥ 1")
+
+
+class FitProblem(eqx.Module):
+    """Everything one target's fit needs, as arrays (vmappable across targets)."""
+
+    crops: tuple[Crop, Crop]
+    observed: tuple[Float[Array, "H W"], Float[Array, "H W"]]
+    weight: tuple[Float[Array, "H W"], Float[Array, "H W"]]
+    sigma: Float[Array, "2"]
+    target: DotTarget
+    path: PathModel
+    W: Float[Array, "M N"]
+    cD0: Float[Array, "K 3"]
+    cr0: Float[Array, "Kr 2"]
+    phot0: Float[Array, "2 2"]
+    scale_D: Float[Array, ""]
+    r0: Float[Array, "N 3"]
+    D0: Float[Array, "N 3"]
+    smooth_weight: Float[Array, ""]
+
+
+class FitResult(eqx.Module):
+    """The fitted path and its uncertainty (coordinates in the world frame, mm, rad)."""
+
+    r: Float[Array, "N 3"]
+    D: Float[Array, "N 3"]
+    D_cov: Float[Array, "N 3 3"]
+    D_sd: Float[Array, "N 3"]
+    crlb_mm: Float[Array, ""]
+    photometry: Float[Array, "2 2"]
+    residual_rms: Float[Array, ""]
+    noise_sigma: Float[Array, ""]
+    steps: Int[Array, ""]
+    converged: Bool[Array, ""]
+    r0: Float[Array, "N 3"]
+    D0: Float[Array, "N 3"]
+
+
+# ----------------------------------------------------------------------------- preparation
+def estimate_noise(crop: np.ndarray, border: int = 3) -> tuple[float, float]:
+    """(background level, read-noise σ) from the crop's outer ring of `border` pixels.
+
+    A clipped standard deviation rather than the MAD: on 8-bit data with σ ≈ 2 the MAD of
+    integer gray levels is itself quantised (1.48 or 2.97), the clipped SD is not.
+    """
+    a = np.asarray(crop, dtype=float)
+    ring = np.concatenate(
+        [
+            a[:border].ravel(),
+            a[-border:].ravel(),
+            a[border:-border, :border].ravel(),
+            a[border:-border, -border:].ravel(),
+        ]
+    )
+    mu, sd = float(np.median(ring)), float(np.std(ring))
+    for _ in range(5):
+        keep = np.abs(ring - mu) <= 3.5 * max(sd, 1e-3)
+        mu, sd = float(np.mean(ring[keep])), float(np.std(ring[keep]))
+    return mu, max(sd, 0.5)
+
+
+def prepare_problem(
+    rig: StereoRig,
+    images: tuple[np.ndarray, np.ndarray],
+    windows: tuple[tuple[int, int, int, int], tuple[int, int, int, int]],
+    target: DotTarget,
+    r0: np.ndarray,
+    D0: np.ndarray,
+    config: FitConfig = FitConfig(),
+    *,
+    saturation: float | None = 255.0,
+    substeps: int | None = None,
+) -> tuple[FitProblem, int]:
+    """Build a `FitProblem` from full images, crop windows (u0, v0, w, h) and an initial path.
+
+    Returns (problem, substeps). Saturated pixels (≥ `saturation`) get zero weight.
+    """
+    r0 = np.asarray(r0, dtype=float)
+    D0 = np.asarray(D0, dtype=float)
+    n = r0.shape[0]
+    if r0.shape != (n, 3) or D0.shape != (n, 3):
+        raise ValueError(f"initial path `r0` {r0.shape} and `D0` {D0.shape} must both be (N, 3)")
+    path = make_path_model(
+        config.path,
+        n,
+        degree=config.degree,
+        tilt_degree=config.tilt_degree,
+        knots=config.knots,
+        rz=r0[:, 2],
+    )
+    crops, obs, wts, sig, phot = [], [], [], [], []
+    for cam, img, (u0, v0, w, h) in zip(rig.cameras, images, windows, strict=True):
+        img = np.asarray(img, dtype=float)
+        sub = img[v0 : v0 + h, u0 : u0 + w]
+        if sub.shape != (h, w):
+            raise ValueError(
+                f"crop window {(u0, v0, w, h)} does not lie inside the image {img.shape}"
+            )
+        crop = make_crop(cam, u0, v0, w, h)
+        b0, s0 = estimate_noise(sub)
+        wt = np.full(sub.shape, 1.0 / s0)
+        if saturation is not None:
+            wt[sub >= saturation] = 0.0
+        wt[~np.asarray(jnp.all(crop.ok, axis=-1))] = 0.0
+        crops.append(crop)
+        obs.append(jnp.asarray(sub))
+        wts.append(jnp.asarray(wt))
+        sig.append(s0)
+        phot.append(b0)
+    # Sub-samples: enough that the dot moves ≤ 0.5 px between them on the initial path.
+    uvl = np.asarray(rig.left.project(jnp.asarray(D0)))
+    uvr = np.asarray(rig.right.project(jnp.asarray(D0)))
+    step_px = max(
+        np.max(np.linalg.norm(np.diff(uvl, axis=0), axis=-1), initial=0.0),
+        np.max(np.linalg.norm(np.diff(uvr, axis=0), axis=-1), initial=0.0),
+    )
+    S = substeps or config.substeps or substeps_for(step_px)
+    W = jnp.asarray(sample_matrix(n, S))
+    cD0, cr0 = path.fit_coefficients(jnp.asarray(r0), jnp.asarray(D0))
+    r_init, D_init = path.poses(cD0, cr0)
+    # Contrast from the flux: Σ(I − b) = a · Σ coverage at the initial path.
+    phot0 = []
+    for crop, o, b0 in zip(crops, obs, phot, strict=True):
+        cov = mean_coverage(crop, target, W @ r_init, W @ D_init)
+        flux = float(jnp.sum(o - b0))
+        area = float(jnp.sum(cov))
+        sign = 1.0 if target.polarity == "bright" else -1.0
+        a0 = flux / area if area > 1.0 else sign * 100.0
+        if np.sign(a0) != sign:
+            a0 = sign * abs(a0)
+        phot0.append([b0, a0])
+    # Position scale: one pixel at the dot's depth in the left camera.
+    z = float(np.mean(np.asarray(rig.left.depth(jnp.asarray(D0)))))
+    scale_D = z / float(rig.left.fx)
+    problem = FitProblem(
+        crops=tuple(crops),
+        observed=tuple(obs),
+        weight=tuple(wts),
+        sigma=jnp.asarray(sig),
+        target=target,
+        path=path,
+        W=W,
+        cD0=cD0,
+        cr0=cr0,
+        phot0=jnp.asarray(phot0),
+        scale_D=jnp.asarray(scale_D),
+        r0=jnp.asarray(r_init),
+        D0=jnp.asarray(D_init),
+        smooth_weight=jnp.asarray(1.0 / config.smoothness_mm if config.path == "free" else 0.0),
+    )
+    return problem, S
+
+
+# ----------------------------------------------------------------------------- residuals
+_SCALE_R = 0.1  # rad per scaled unit
+
+
+def _unpack(z, problem: FitProblem):
+    K = problem.cD0.shape[0]
+    Kr = problem.cr0.shape[0]
+    cD = z[: 3 * K].reshape(K, 3) * problem.scale_D
+    cr = z[3 * K : 3 * K + 2 * Kr].reshape(Kr, 2) * _SCALE_R
+    ph = z[3 * K + 2 * Kr :].reshape(2, 2) * problem.sigma[:, None] * jnp.array([1.0, 10.0])
+    return cD, cr, ph
+
+
+def _pack(cD, cr, ph, problem: FitProblem):
+    return jnp.concatenate(
+        [
+            (cD / problem.scale_D).ravel(),
+            (cr / _SCALE_R).ravel(),
+            (ph / (problem.sigma[:, None] * jnp.array([1.0, 10.0]))).ravel(),
+        ]
+    )
+
+
+def _residuals(z, problem: FitProblem):
+    cD, cr, ph = _unpack(z, problem)
+    r, D = problem.path.poses(cD, cr)
+    r_sub, D_sub = problem.W @ r, problem.W @ D
+    out = []
+    for c in range(2):
+        cov = mean_coverage(problem.crops[c], problem.target, r_sub, D_sub)
+        model = ph[c, 0] + ph[c, 1] * cov
+        out.append(((problem.observed[c] - model) * problem.weight[c]).ravel())
+    # Smoothness prior (path="free"; weight 0 otherwise): second differences of D.
+    d2 = D[2:] - 2.0 * D[1:-1] + D[:-2]
+    out.append((problem.smooth_weight * d2).ravel())
+    return jnp.concatenate(out)
+
+
+# ----------------------------------------------------------------------------- solve
+def _solve_z(problem: FitProblem, config: FitConfig):
+    z0 = _pack(problem.cD0, problem.cr0, problem.phot0, problem)
+    if config.solver == "optimistix":
+        solver = optx.LevenbergMarquardt(rtol=config.rtol, atol=config.atol)
+        sol = optx.least_squares(
+            lambda z, p: _residuals(z, p),
+            solver,
+            z0,
+            args=problem,
+            max_steps=config.max_steps,
+            throw=False,
+        )
+        return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
+    import jaxopt
+
+    lm = jaxopt.LevenbergMarquardt(
+        residual_fun=lambda z, p: _residuals(z, p),
+        maxiter=config.max_steps,
+        tol=config.atol,
+        xtol=config.rtol,
+        gtol=config.atol,
+        jit=True,
+    )
+    z, state = lm.run(z0, problem)
+    return z, state.iter_num, state.iter_num < config.max_steps
+
+
+def _uncertainty(z, problem: FitProblem, key):
+    J = jax.jacfwd(_residuals)(z, problem)
+    F = J.T @ J  # Fisher information of the whitened residuals
+    # Pseudo-inverse through eigh: a parameter the data do not constrain (e.g. a tilt of
+    # a dot seen face-on) shows as a huge variance instead of a NaN.
+    evals, evecs = jnp.linalg.eigh(F)
+    tiny = evals.max() * 1e-14
+    inv = jnp.where(evals > tiny, 1.0 / jnp.where(evals > tiny, evals, 1.0), 0.0)
+    cov_z = (evecs * inv) @ evecs.T
+
+    def positions(zz):
+        cD, cr, _ = _unpack(zz, problem)
+        return problem.path.poses(cD, cr)[1].ravel()
+
+    G = jax.jacfwd(positions)(z)  # exact: the path is linear in z
+    cov_D = G @ cov_z @ G.T
+    n = problem.path.moments
+    blocks = cov_D.reshape(n, 3, n, 3)
+    D_cov = jnp.stack([blocks[i, :, i, :] for i in range(n)])
+    D_sd = jnp.sqrt(jnp.clip(jnp.diagonal(D_cov, axis1=-2, axis2=-1), 0.0))
+    # The mean path error the bound predicts, E‖e_i‖ averaged over moments.
+    ev, V = jnp.linalg.eigh(cov_D)
+    L = V * jnp.sqrt(jnp.clip(ev, 0.0))
+    e = jax.random.normal(key, (512, 3 * n), dtype=z.dtype) @ L.T
+    crlb = jnp.mean(jnp.linalg.norm(e.reshape(512, n, 3), axis=-1))
+    res = _residuals(z, problem)
+    npx = sum(problem.observed[c].size for c in range(2))
+    # RMS of the image residuals in gray levels (undo the whitening).
+    rms = jnp.sqrt(
+        jnp.mean(
+            jnp.concatenate(
+                [
+                    (res[: problem.observed[0].size] * problem.sigma[0]),
+                    res[problem.observed[0].size : npx] * problem.sigma[1],
+                ]
+            )
+            ** 2
+        )
+    )
+    return D_cov, D_sd, crlb, rms
+
+
+def _fit_one(problem: FitProblem, config: FitConfig) -> FitResult:
+    z, steps, ok = _solve_z(problem, config)
+    D_cov, D_sd, crlb, rms = _uncertainty(z, problem, jax.random.PRNGKey(0))
+    cD, cr, ph = _unpack(z, problem)
+    r, D = problem.path.poses(cD, cr)
+    return FitResult(
+        r=r,
+        D=D,
+        D_cov=D_cov,
+        D_sd=D_sd,
+        crlb_mm=crlb,
+        photometry=ph,
+        residual_rms=rms,
+        noise_sigma=jnp.mean(problem.sigma),
+        steps=jnp.asarray(steps),
+        converged=ok & jnp.all(jnp.isfinite(z)),
+        r0=problem.r0,
+        D0=problem.D0,
+    )
+
+
+_solve_jit = eqx.filter_jit(_fit_one)
+_batch_jit = eqx.filter_jit(jax.vmap(_fit_one, in_axes=(0, None)))
+
+
+def solve(problem: FitProblem, config: FitConfig = FitConfig()) -> FitResult:
+    """Fit one target: LM from the problem's initial path, then the Fisher covariance."""
+    return _solve_jit(problem, config)
+
+
+def fit_target(
+    rig: StereoRig,
+    images: tuple[np.ndarray, np.ndarray],
+    windows,
+    target: DotTarget,
+    r0: np.ndarray,
+    D0: np.ndarray,
+    config: FitConfig = FitConfig(),
+    **kwargs,
+) -> FitResult:
+    """`prepare_problem` then `solve`: one target from full images and an initial path."""
+    problem, _ = prepare_problem(rig, images, windows, target, r0, D0, config, **kwargs)
+    return solve(problem, config)
+
+
+# ----------------------------------------------------------------------------- batches
+def stack_problems(problems: list[FitProblem]) -> FitProblem:
+    """Stack problems of identical shapes (same crop sizes, moments, substeps) on axis 0."""
+    # Crop offsets are static metadata that the fit never reads (the rays are already
+    # computed); zero them so that problems of different targets share one structure.
+    problems = [
+        dataclasses.replace(p, crops=tuple(dataclasses.replace(c, u0=0, v0=0) for c in p.crops))
+        for p in problems
+    ]
+    leaves0, tree0 = jax.tree.flatten(problems[0])
+    for i, p in enumerate(problems[1:], start=1):
+        leaves, tree = jax.tree.flatten(p)
+        if tree != tree0 or any(a.shape != b.shape for a, b in zip(leaves, leaves0, strict=True)):
+            raise ValueError(
+                f"problem {i} differs in structure or shape from problem 0: batch problems "
+                "need the same crop size, moments, substeps and path model"
+            )
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *problems)
+
+
+def fit_batch(problems: FitProblem, config: FitConfig = FitConfig(), *, devices=None) -> FitResult:
+    """Fit a stacked batch of problems (`stack_problems`), vmapped and sharded over devices.
+
+    The batch axis is split over `devices` (default: all of `jax.devices()`, across hosts
+    when `jax.distributed` is initialised) with a `NamedSharding`; the batch is padded to a
+    multiple of the device count and the padding dropped from the result.
+    """
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = list(jax.devices() if devices is None else devices)
+    b = jax.tree.leaves(problems)[0].shape[0]
+    nd = len(devices)
+    pad = (-b) % nd
+    if pad:
+        problems = jax.tree.map(
+            lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), problems
+        )
+    mesh = Mesh(np.array(devices), ("batch",))
+    shard = NamedSharding(mesh, PartitionSpec("batch"))
+    problems = jax.device_put(problems, shard)
+    out = _batch_jit(problems, config)
+    return jax.tree.map(lambda x: x[:b], out)
