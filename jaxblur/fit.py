@@ -156,12 +156,14 @@ def prepare_problem(
     D0: np.ndarray,
     config: FitConfig = FitConfig(),
     *,
-    saturation: float | None = 255.0,
+    levels: tuple[float, float] | None = (0.0, 255.0),
     substeps: int | None = None,
 ) -> tuple[FitProblem, int]:
     """Build a `FitProblem` from full images, crop windows (u0, v0, w, h) and an initial path.
 
-    Returns (problem, substeps). Saturated pixels (≥ `saturation`) get zero weight.
+    Returns (problem, substeps). Pixels clipped at either end of the sensor's range
+    (≤ levels[0] or ≥ levels[1]) get zero weight: a clipped value is not Gaussian about
+    the model, and keeping it would bias the fit.
     """
     r0 = np.asarray(r0, dtype=float)
     D0 = np.asarray(D0, dtype=float)
@@ -187,8 +189,8 @@ def prepare_problem(
         crop = make_crop(cam, u0, v0, w, h)
         b0, s0 = estimate_noise(sub)
         wt = np.full(sub.shape, 1.0 / s0)
-        if saturation is not None:
-            wt[sub >= saturation] = 0.0
+        if levels is not None:
+            wt[(sub <= levels[0]) | (sub >= levels[1])] = 0.0
         wt[~np.asarray(jnp.all(crop.ok, axis=-1))] = 0.0
         crops.append(crop)
         obs.append(jnp.asarray(sub))
@@ -293,12 +295,16 @@ def _solve_z(problem: FitProblem, config: FitConfig):
         return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
     import jaxopt
 
+    # Materialised Jacobian (jacfwd through the renderer's block custom_jvp) and QR, as
+    # optimistix does; jaxopt's default (matrix-free CG) is ~30× slower here.
     lm = jaxopt.LevenbergMarquardt(
         residual_fun=lambda z, p: _residuals(z, p),
         maxiter=config.max_steps,
-        tol=config.atol,
+        stop_criterion="madsen-nielsen",
         xtol=config.rtol,
-        gtol=config.atol,
+        gtol=1e-6,
+        solver="qr",
+        materialize_jac=True,
         jit=True,
     )
     z, state = lm.run(z0, problem)

@@ -1,0 +1,333 @@
+"""Capture folder in, result.json out: detection, initial paths, fits, and the CLI around them.
+
+This is the edge of the package (files, progress, warnings); the physics is in `fit` and
+`render`. All targets of one capture are fitted on crops of one common size and one
+substep count, so the fit compiles once per capture and not once per dot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from . import __version__
+from .detect import Target, find_targets, initial_path
+from .fit import FitConfig, FitResult, fit_batch, prepare_problem, solve, stack_problems
+from .io import Capture, load_capture, write_result
+from .render import DotTarget, moment_times, substeps_for
+
+__all__ = ["FittedTarget", "fit_capture", "result_dict", "add_fit_arguments", "add_demo_arguments"]
+
+
+@dataclass
+class FittedTarget:
+    """One target's detection, windows and fit."""
+
+    id: int
+    target: Target
+    windows: tuple[tuple[int, int, int, int], tuple[int, int, int, int]]
+    result: FitResult
+    seconds: float
+
+
+class _Progress:
+    """A one-line progress bar on stderr (no dependency; silent when disabled)."""
+
+    def __init__(self, total: int, label: str, enabled: bool = True):
+        self.total, self.label, self.enabled, self.n = total, label, enabled, 0
+        self.t0 = time.perf_counter()
+        self._draw()
+
+    def _draw(self, note: str = ""):
+        if not self.enabled:
+            return
+        width = 24
+        done = int(width * self.n / max(self.total, 1))
+        el = time.perf_counter() - self.t0
+        bar = "#" * done + "." * (width - done)
+        print(
+            f"\r{self.label} [{bar}] {self.n}/{self.total} {el:6.1f}s {note}",
+            end="",
+            file=sys.stderr,
+        )
+
+    def update(self, note: str = ""):
+        self.n += 1
+        self._draw(note)
+
+    def close(self):
+        if self.enabled:
+            print(file=sys.stderr)
+
+
+def _window(crop, size: tuple[int, int], shape: tuple[int, int]) -> tuple[int, int, int, int]:
+    """A window of the common `size` (w, h) centred on a detector crop, inside the image."""
+    w, h = size
+    H, W = shape
+    cu = crop.u0 + crop.width / 2.0
+    cv = crop.v0 + crop.height / 2.0
+    u0 = int(np.clip(round(cu - w / 2.0), 0, max(W - w, 0)))
+    v0 = int(np.clip(round(cv - h / 2.0), 0, max(H - h, 0)))
+    return u0, v0, min(w, W), min(h, H)
+
+
+def _round_up(x: float, m: int = 16) -> int:
+    return int(m * np.ceil(x / m))
+
+
+def fit_capture(
+    capture: Capture,
+    config: FitConfig | None = None,
+    *,
+    moments: int | None = None,
+    batch: bool = False,
+    progress: bool = True,
+) -> tuple[list[FittedTarget], list[dict]]:
+    """Detect, match and fit every dot of a capture.
+
+    Returns (fitted targets, skipped targets with reasons). Dots whose streak touches the
+    image border are skipped with a warning (a cut streak would bias the fit); saturated
+    pixels are masked from the residual.
+    """
+    config = FitConfig() if config is None else config
+    n = int(moments or capture.moments)
+    search = find_targets(
+        capture.rig,
+        capture.left,
+        capture.right,
+        capture.radius_mm,
+        capture.polarity,
+        hints=capture.hints,
+        bit_depth=capture.bit_depth,
+        names=(str(capture.folder / "left.png"), str(capture.folder / "right.png")),
+    )
+    skipped = [
+        {"reason": s.reason, "hint": None if s.hint is None else np.asarray(s.hint).tolist()}
+        for s in search.skipped
+    ]
+    usable: list[Target] = []
+    for tg in search.targets:
+        if "touches_border" in tg.flags:
+            msg = (
+                f"target at left {np.round(tg.left.centroid, 1).tolist()} touches the image "
+                "border: skipped"
+            )
+            warnings.warn(msg, stacklevel=2)
+            skipped.append(
+                {"reason": "touches_border", "left_px": np.asarray(tg.left.centroid).tolist()}
+            )
+            continue
+        usable.append(tg)
+    if not usable:
+        return [], skipped
+    shape = capture.left.shape
+    # One crop size and one substep count for all dots: one compilation per capture.
+    w = _round_up(max(max(t.crop_left.width, t.crop_right.width) for t in usable))
+    h = _round_up(max(max(t.crop_left.height, t.crop_right.height) for t in usable))
+    target = DotTarget(capture.radius_mm, capture.polarity)
+    inits = [initial_path(capture.rig, t.left, t.right, n, capture.radius_mm) for t in usable]
+    step = 0.0
+    for _r0, D0 in inits:
+        for cam in capture.rig.cameras:
+            uv = np.asarray(cam.project(D0))
+            step = max(step, float(np.max(np.linalg.norm(np.diff(uv, axis=0), axis=-1), initial=0)))
+    S = config.substeps or substeps_for(step)
+    sat = float(2**capture.bit_depth - 1)
+    problems, windows = [], []
+    for tg, (r0, D0) in zip(usable, inits, strict=True):
+        win = (_window(tg.crop_left, (w, h), shape), _window(tg.crop_right, (w, h), shape))
+        prob, _ = prepare_problem(
+            capture.rig,
+            (capture.left, capture.right),
+            win,
+            target,
+            r0,
+            D0,
+            config,
+            levels=(0.0, sat),
+            substeps=S,
+        )
+        problems.append(prob)
+        windows.append(win)
+    fitted = []
+    if batch:
+        t0 = time.perf_counter()
+        res = fit_batch(stack_problems(problems), config)
+        jax.block_until_ready(res)
+        dt = (time.perf_counter() - t0) / len(problems)
+        for k, (tg, win) in enumerate(zip(usable, windows, strict=True)):
+            one = jax.tree.map(lambda x, k=k: x[k], res)
+            fitted.append(FittedTarget(k, tg, win, one, dt))
+    else:
+        bar = _Progress(len(problems), "fitting dots", progress)
+        for k, (tg, win, prob) in enumerate(zip(usable, windows, problems, strict=True)):
+            t0 = time.perf_counter()
+            res = solve(prob, config)
+            jax.block_until_ready(res)
+            dt = time.perf_counter() - t0
+            fitted.append(FittedTarget(k, tg, win, res, dt))
+            bar.update(
+                f"dot {k}: {int(res.steps)} steps{'' if bool(res.converged) else ' NOT converged'}"
+            )
+        bar.close()
+    for f in fitted:
+        if not bool(f.result.converged):
+            warnings.warn(
+                f"target {f.id}: the fit did not converge in {int(f.result.steps)} steps; "
+                "written with converged=false",
+                stacklevel=2,
+            )
+    return fitted, skipped
+
+
+def _moments_list(t, r, D, D_sd=None):
+    out = []
+    for i in range(len(t)):
+        m = {
+            "t": float(t[i]),
+            "D_mm": np.asarray(D[i]).tolist(),
+            "r_rad": np.asarray(r[i]).tolist(),
+        }
+        if D_sd is not None:
+            m["D_sd_mm"] = np.asarray(D_sd[i]).tolist()
+        out.append(m)
+    return out
+
+
+def result_dict(capture: Capture, fitted: list[FittedTarget], skipped: list[dict]) -> dict:
+    """The result.json of DESIGN.md's output contract (world frame, mm, rad)."""
+    targets = []
+    for f in fitted:
+        res = f.result
+        n = res.D.shape[0]
+        t = moment_times(n)
+        targets.append(
+            {
+                "id": f.id,
+                "left_px": np.asarray(f.target.left.centroid).tolist(),
+                "right_px": np.asarray(f.target.right.centroid).tolist(),
+                "converged": bool(res.converged),
+                "steps": int(res.steps),
+                "residual_rms": float(res.residual_rms),
+                "noise_sigma": float(res.noise_sigma),
+                "crlb_mm": float(res.crlb_mm),
+                "seconds": float(f.seconds),
+                "flags": list(f.target.flags),
+                "windows": [list(map(int, w)) for w in f.windows],
+                "moments": _moments_list(t, res.r, res.D, res.D_sd),
+                "initial_moments": _moments_list(t, res.r0, res.D0),
+            }
+        )
+    return {
+        "jaxblur_version": __version__,
+        "capture": str(capture.folder),
+        "moments": int(fitted[0].result.D.shape[0]) if fitted else int(capture.moments),
+        "targets": targets,
+        "skipped": skipped,
+    }
+
+
+# ----------------------------------------------------------------------------- CLI
+def _config_from_args(args) -> FitConfig:
+    return FitConfig(path=args.path, solver=args.solver, max_steps=args.max_steps)
+
+
+def _add_common(p: argparse.ArgumentParser):
+    p.add_argument("--moments", type=int, default=None, help="moments N (default: capture.json's)")
+    p.add_argument("--path", default="poly", choices=["poly", "spline", "free"], help="path model")
+    p.add_argument("--solver", default="optimistix", choices=["optimistix", "jaxopt"])
+    p.add_argument("--max-steps", type=int, default=100, help="LM step limit")
+    p.add_argument("--batch", action="store_true", help="fit all dots at once (vmapped, sharded)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def add_fit_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "capture", type=Path, help="capture folder (calibration.yaml, left/right.png, capture.json)"
+    )
+    p.add_argument(
+        "--out", type=Path, default=None, help="result.json path (default CAPTURE/result.json)"
+    )
+    p.add_argument(
+        "--plot", type=Path, default=None, help="write a PNG of observed/rendered/residual crops"
+    )
+    _add_common(p)
+    p.set_defaults(func=_run_fit)
+
+
+def _run_fit(args) -> int:
+    capture = load_capture(args.capture)
+    fitted, skipped = fit_capture(
+        capture,
+        _config_from_args(args),
+        moments=args.moments,
+        batch=args.batch,
+        progress=not args.quiet,
+    )
+    if not fitted:
+        raise ValueError(f"{args.capture}: no dot could be fitted ({len(skipped)} skipped)")
+    out = args.out or (args.capture / "result.json")
+    write_result(out, result_dict(capture, fitted, skipped))
+    ok = sum(bool(f.result.converged) for f in fitted)
+    print(f"wrote {out}: {len(fitted)} dots fitted ({ok} converged), {len(skipped)} skipped")
+    if args.plot is not None:
+        from .plot import plot_fit
+
+        plot_fit(capture, fitted, args.plot)
+        print(f"wrote {args.plot}")
+    return 0 if ok == len(fitted) else 1
+
+
+def add_demo_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--blur", type=float, default=15.0, help="blur in pixels (3–30 typical)")
+    p.add_argument("--targets", type=int, default=3, help="dots in the synthetic capture")
+    p.add_argument("--keep", type=Path, default=None, help="keep the capture folder here")
+    _add_common(p)
+    p.set_defaults(func=_run_demo)
+
+
+def _run_demo(args) -> int:
+    import tempfile
+
+    from .metrics import path_error
+    from .synth import synthesize
+
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = args.keep or Path(tmp) / "capture"
+        print(f"synthesising the canonical capture ({args.targets} dots, {args.blur} px blur) ...")
+        truth = synthesize(folder, seed=args.seed, blur_px=args.blur, n_targets=args.targets)
+        capture = load_capture(folder)
+        fitted, skipped = fit_capture(
+            capture,
+            _config_from_args(args),
+            moments=args.moments,
+            batch=args.batch,
+            progress=not args.quiet,
+        )
+        write_result(folder / "result.json", result_dict(capture, fitted, skipped))
+        true_paths = [np.array([m["D_mm"] for m in tt["moments"]]) for tt in truth["targets"]]
+        head = ("dot", "initial mm", "fitted mm", "CRLB mm", "steps", "conv", "s")
+        print(" ".join(f"{h:>{w}}" for h, w in zip(head, (3, 10, 10, 8, 5, 5, 6), strict=True)))
+        for f in fitted:
+            # The truth dot nearest to this fit (detection order need not be synthesis order).
+            D = np.asarray(f.result.D)
+            errs = [path_error(D, tp) for tp in true_paths]
+            j = int(np.argmin(errs))
+            e0 = path_error(np.asarray(f.result.D0), true_paths[j])
+            print(
+                f"{f.id:>3} {e0:>10.4f} {errs[j]:>10.4f} {float(f.result.crlb_mm):>8.4f} "
+                f"{int(f.result.steps):>5} {str(bool(f.result.converged)):>5} {f.seconds:>6.2f}"
+            )
+        if skipped:
+            print(f"skipped: {skipped}")
+        if args.keep:
+            print(f"capture and result.json kept in {folder}")
+    return 0
