@@ -55,7 +55,12 @@ class FitConfig(eqx.Module):
     """Static settings of a fit (all hashable: they select what is compiled).
 
     path: "poly" (default), "spline" or "free" (see `jaxblur.path`).
-    degree / tilt_degree / knots: the path model's size.
+    degree: the position polynomial's degree, or "auto" (default): fit the degrees in
+        `degrees` in turn, each warm-started from the last, and keep the one with the
+        smallest Bayesian information criterion χ² + k·ln(n). Low degrees first also
+        steer LM around the local minima that a curved streak has for a straight start.
+    degrees: the candidate degrees for degree="auto".
+    tilt_degree / knots: the tilt polynomial's degree; the spline's interior knots.
     smoothness_mm: for path="free", the scale (mm) of the prior on the second
         difference of D between moments (residual Δ²D / smoothness_mm); 0.05 mm is
         loose for paths of a few mm over an exposure.
@@ -67,15 +72,20 @@ class FitConfig(eqx.Module):
     """
 
     path: str = eqx.field(static=True, default="poly")
-    degree: int = eqx.field(static=True, default=3)
+    degree: int | str = eqx.field(static=True, default="auto")
+    degrees: tuple[int, ...] = eqx.field(static=True, default=(2, 4, 6))
     tilt_degree: int = eqx.field(static=True, default=1)
     knots: int = eqx.field(static=True, default=2)
     smoothness_mm: float = eqx.field(static=True, default=0.05)
     substeps: int | None = eqx.field(static=True, default=None)
     solver: Literal["optimistix", "jaxopt"] = eqx.field(static=True, default="optimistix")
-    rtol: float = eqx.field(static=True, default=1e-7)
-    atol: float = eqx.field(static=True, default=1e-7)
+    rtol: float = eqx.field(static=True, default=1e-5)
+    atol: float = eqx.field(static=True, default=1e-5)
     max_steps: int = eqx.field(static=True, default=100)
+
+    @property
+    def max_degree(self) -> int:
+        return max(self.degrees) if self.degree == "auto" else int(self.degree)
 
     def __check_init__(self):
         if self.solver not in ("optimistix", "jaxopt"):
@@ -84,6 +94,10 @@ class FitConfig(eqx.Module):
             )
         if self.path not in ("poly", "spline", "free"):
             raise ValueError(f"`FitConfig(path={self.path!r})` must be 'poly', 'spline' or 'free'")
+        if self.degree != "auto" and not (isinstance(self.degree, int) and self.degree >= 0):
+            raise ValueError(f"`FitConfig(degree={self.degree!r})` must be 'auto' or an int ≥ 0")
+        if self.degree == "auto" and (not self.degrees or min(self.degrees) < 0):
+            raise ValueError(f"`FitConfig(degrees={self.degrees!r})` must be non-empty, ≥ 0")
         if self.max_steps < 1:
             raise ValueError(f"`FitConfig(max_steps={self.max_steps})` must be ≥ 1")
 
@@ -105,6 +119,7 @@ class FitProblem(eqx.Module):
     r0: Float[Array, "N 3"]
     D0: Float[Array, "N 3"]
     smooth_weight: Float[Array, ""]
+    pin: Float[Array, "P"]
 
 
 class FitResult(eqx.Module):
@@ -122,6 +137,9 @@ class FitResult(eqx.Module):
     converged: Bool[Array, ""]
     r0: Float[Array, "N 3"]
     D0: Float[Array, "N 3"]
+    params: Float[Array, "P"]
+    chi2: Float[Array, ""]
+    degree: Int[Array, ""]
 
 
 # ----------------------------------------------------------------------------- preparation
@@ -173,7 +191,7 @@ def prepare_problem(
     path = make_path_model(
         config.path,
         n,
-        degree=config.degree,
+        degree=config.max_degree,
         tilt_degree=config.tilt_degree,
         knots=config.knots,
         rz=r0[:, 2],
@@ -237,6 +255,7 @@ def prepare_problem(
         r0=jnp.asarray(r_init),
         D0=jnp.asarray(D_init),
         smooth_weight=jnp.asarray(1.0 / config.smoothness_mm if config.path == "free" else 0.0),
+        pin=jnp.zeros(3 * cD0.shape[0] + 2 * cr0.shape[0] + 4),
     )
     return problem, S
 
@@ -276,6 +295,8 @@ def _residuals(z, problem: FitProblem):
     # Smoothness prior (path="free"; weight 0 otherwise): second differences of D.
     d2 = D[2:] - 2.0 * D[1:-1] + D[:-2]
     out.append((problem.smooth_weight * d2).ravel())
+    # Pinned parameters (degree selection): a stiff residual holds them at their start.
+    out.append(problem.pin * (z - _pack(problem.cD0, problem.cr0, problem.phot0, problem)))
     return jnp.concatenate(out)
 
 
@@ -353,11 +374,19 @@ def _uncertainty(z, problem: FitProblem, key):
     return D_cov, D_sd, crlb, rms
 
 
+def _image_chi2(z, problem: FitProblem):
+    res = _residuals(z, problem)
+    npx = problem.observed[0].size + problem.observed[1].size
+    return jnp.sum(res[:npx] ** 2)
+
+
 def _fit_one(problem: FitProblem, config: FitConfig) -> FitResult:
     z, steps, ok = _solve_z(problem, config)
     D_cov, D_sd, crlb, rms = _uncertainty(z, problem, jax.random.PRNGKey(0))
     cD, cr, ph = _unpack(z, problem)
     r, D = problem.path.poses(cD, cr)
+    K = problem.cD0.shape[0]
+    free_orders = jnp.sum(problem.pin[: 3 * K : 3] == 0)
     return FitResult(
         r=r,
         D=D,
@@ -371,16 +400,86 @@ def _fit_one(problem: FitProblem, config: FitConfig) -> FitResult:
         converged=ok & jnp.all(jnp.isfinite(z)),
         r0=problem.r0,
         D0=problem.D0,
+        params=z,
+        chi2=_image_chi2(z, problem),
+        degree=free_orders - 1,
+    )
+
+
+def _without_offsets(problem: FitProblem) -> FitProblem:
+    """The problem with its crops' offsets zeroed.
+
+    Crop offsets are static metadata that the fit never reads (the rays are already
+    computed), but as static fields they key the jit cache: left in, every dot at a new
+    place in the image would recompile the whole fit (~15 s on 2 CPU cores).
+    """
+    return dataclasses.replace(
+        problem, crops=tuple(dataclasses.replace(c, u0=0, v0=0) for c in problem.crops)
     )
 
 
 _solve_jit = eqx.filter_jit(_fit_one)
 _batch_jit = eqx.filter_jit(jax.vmap(_fit_one, in_axes=(0, None)))
 
+_PIN = 1e4  # whitened residual per scaled unit: holds a pinned coefficient to ~1e-4 px
+
+
+def _pin_vector(problem: FitProblem, degree: int) -> Array:
+    """Pins for the Legendre position coefficients of order > degree (batched or not)."""
+    K = problem.cD0.shape[-2]
+    Kr = problem.cr0.shape[-2]
+    orders = np.repeat(np.arange(K), 3)
+    pin = np.concatenate([np.where(orders > degree, _PIN, 0.0), np.zeros(2 * Kr + 4)])
+    return jnp.broadcast_to(jnp.asarray(pin), problem.pin.shape)
+
+
+def _staged(run, problem: FitProblem, config: FitConfig) -> FitResult:
+    """Fit each candidate degree in turn, warm-started, and keep the smallest BIC.
+
+    `run` solves one stage (a single or a vmapped problem); the selection is elementwise,
+    so the same code serves `solve` and `fit_batch`.
+    """
+    if config.path != "poly" or config.degree != "auto":
+        return run(problem, config)
+    n_obs = sum(jnp.sum(w > 0, axis=(-2, -1)) for w in problem.weight)
+    best, best_bic, total_steps = None, None, 0
+    for d in sorted(set(config.degrees)):
+        pin = _pin_vector(problem, d)
+        problem = dataclasses.replace(problem, pin=pin)
+        res = run(problem, config)
+        k = jnp.sum(pin == 0, axis=-1)
+        bic = res.chi2 + k * jnp.log(n_obs)
+        total_steps = total_steps + res.steps
+        if best is None:
+            best, best_bic = res, bic
+        else:
+            better = bic < best_bic
+
+            def pick(new, old, better=better):
+                return jnp.where(
+                    better.reshape(better.shape + (1,) * (new.ndim - better.ndim)), new, old
+                )
+
+            best = jax.tree.map(pick, res, best)
+            best_bic = jnp.where(better, bic, best_bic)
+        # Warm start: the next stage begins where this one ended (higher orders at 0).
+        cD, cr, ph = (
+            jax.vmap(_unpack)(res.params, problem)
+            if res.params.ndim > 1
+            else _unpack(res.params, problem)
+        )
+        problem = dataclasses.replace(problem, cD0=cD, cr0=cr, phot0=ph)
+    return dataclasses.replace(best, steps=total_steps)
+
 
 def solve(problem: FitProblem, config: FitConfig = FitConfig()) -> FitResult:
-    """Fit one target: LM from the problem's initial path, then the Fisher covariance."""
-    return _solve_jit(problem, config)
+    """Fit one target: LM from the problem's initial path, then the Fisher covariance.
+
+    With `config.degree == "auto"` the candidate degrees are fitted in turn (see
+    `FitConfig`); `FitResult.steps` is then the total over the stages and
+    `FitResult.degree` the degree kept.
+    """
+    return _staged(_solve_jit, _without_offsets(problem), config)
 
 
 def fit_target(
@@ -401,12 +500,7 @@ def fit_target(
 # ----------------------------------------------------------------------------- batches
 def stack_problems(problems: list[FitProblem]) -> FitProblem:
     """Stack problems of identical shapes (same crop sizes, moments, substeps) on axis 0."""
-    # Crop offsets are static metadata that the fit never reads (the rays are already
-    # computed); zero them so that problems of different targets share one structure.
-    problems = [
-        dataclasses.replace(p, crops=tuple(dataclasses.replace(c, u0=0, v0=0) for c in p.crops))
-        for p in problems
-    ]
+    problems = [_without_offsets(p) for p in problems]
     leaves0, tree0 = jax.tree.flatten(problems[0])
     for i, p in enumerate(problems[1:], start=1):
         leaves, tree = jax.tree.flatten(p)
@@ -438,5 +532,5 @@ def fit_batch(problems: FitProblem, config: FitConfig = FitConfig(), *, devices=
     mesh = Mesh(np.array(devices), ("batch",))
     shard = NamedSharding(mesh, PartitionSpec("batch"))
     problems = jax.device_put(problems, shard)
-    out = _batch_jit(problems, config)
+    out = _staged(_batch_jit, problems, config)
     return jax.tree.map(lambda x: x[:b], out)
