@@ -6,8 +6,9 @@ camera's iterative undistortion) meets the target plane, and the pixel's value c
 the signed distance of the hit point to the dot's edge (eq. 17, C(X, Y, 0)), converted to
 pixel units with the exact local footprint of the pixel on the plane. The coverage of a
 square pixel by a straight edge at that distance and orientation is computed in closed
-form (the CDF of a trapezoid), so the image is anti-aliased by the pixel's true footprint
-and is smooth in the pose — no fixed blur.
+form (the CDF of a trapezoid), with a first-order correction for the edge's curvature, so
+the image is anti-aliased by the pixel's true footprint and is smooth in the pose — no
+fixed blur.
 
 The blurred image is the average of those images (eq. 19–20). The exposure is integrated
 between moments: each moment stands for the interval [t_i − 1/2N, t_i + 1/2N], sampled at
@@ -16,12 +17,34 @@ continuous exposure is modelled without the ghosting of N discrete images.
 
 The per-moment structure (each sub-sample's image depends on its own pose only) is exposed
 twice: `sample_jacobian` gives the 6-column blocks, and `mean_coverage` carries a
-`jax.custom_jvp` that uses them, so that `jax.jacfwd` of anything built on it (the fit's
-residuals) costs one vmapped block Jacobian instead of one render per parameter.
+`jax.custom_jvp` that uses them, so that `jax.jacfwd` / `jax.linearize` of anything built
+on it (the fit's residuals) costs one block Jacobian per sub-sample (in closed form,
+`_coverage_kernel_jac`) and one matrix product, instead of one render per parameter.
+
+Accuracy (tests/test_render.py, experiments/bench_render.py). Against a truth of hard
+edges, 8 × 8 supersampling and 32 sub-samples per moment, on the canonical 64 × 64 crops
+(f ≈ 2500 px, k1 ≈ −0.12, k2 ≈ 0.05, 5 mm dot at ≈ 1000 mm, background 20, contrast 180,
+16 moments), the defaults — edge="box", supersample=1, substeps=4 — stay within 0.5 % of
+the contrast for 3–30 px of blur: measured 0.74 / 0.24 / 0.18 gray levels (0.41 / 0.13 /
+0.10 %) at 3 / 18 / 30 px, most of it the truth's own 8 × 8 sampling error (against a
+16 × 16 truth: 0.28 / 0.09 / 0.17). Without the curvature correction the 3 px case is
+0.94 gray levels (0.52 %); with substeps=1 the 30 px streak ghosts (> 0.5 %). Known limit:
+a dot seen within ~2° of edge-on is a sliver narrower than a pixel, whose two edges share
+pixels; the one-edge pixel model over-covers it (up to ~2× the light at 89°; 1 % at 85°).
+
+Speed. The per-pixel work is scalar arithmetic on component planes, fused by XLA into a
+few loops; with `Crop.window` (see `window_for`) each sub-sample is evaluated only in a
+window around its projected centre, which equals the full evaluation exactly when the
+window holds the dot (coverage is exactly 0 beyond one pixel outside the edge). On the
+canonical two 64 × 64 crops, 16 moments × 4 sub-samples, float64, 2 CPU cores:
+render ≈ 3 ms, full 96-column Jacobian ≈ 45 ms, ≈ 40× faster than plain `jax.jacfwd`
+(`python experiments/bench_render.py`).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 
 import equinox as eqx
@@ -38,6 +61,7 @@ __all__ = [
     "Photometry",
     "Crop",
     "make_crop",
+    "window_for",
     "moment_times",
     "sample_matrix",
     "substep_poses",
@@ -121,6 +145,11 @@ class Crop(eqx.Module):
     footprint of a pixel on the target plane, for exact anti-aliasing); origin the camera
     centre. ok is False where the camera's undistortion did not converge: those pixels
     render as background.
+
+    window (static): if set, each sub-sample's sharp image is evaluated only in a
+    window × window block of pixels around the dot's projected centre (the rest of the
+    crop is exactly 0 coverage there). It must hold the whole sharp dot plus its
+    anti-aliasing footprint: use `window_for`. None evaluates every pixel.
     """
 
     origin: Float[Array, "3"]
@@ -131,10 +160,19 @@ class Crop(eqx.Module):
     u0: int = eqx.field(static=True)
     v0: int = eqx.field(static=True)
     supersample: int = eqx.field(static=True)
+    window: int | None = eqx.field(static=True, default=None)
+
+    def __check_init__(self):
+        if self.window is not None and not int(self.window) >= 1:
+            raise ValueError(f"`Crop(window={self.window})` must be a positive int or None")
 
     @property
     def shape(self) -> tuple[int, int]:
         return self.dirs.shape[0], self.dirs.shape[1]
+
+    def with_window(self, window: int | None) -> Crop:
+        """The same rays with another evaluation window (see the class docstring)."""
+        return dataclasses.replace(self, window=None if window is None else int(window))
 
     def pixel_centres(self) -> Float[Array, "H W 2"]:
         h, w = self.shape
@@ -147,12 +185,20 @@ class Crop(eqx.Module):
 
 
 def make_crop(
-    camera: Camera, u0: int, v0: int, width: int, height: int, *, supersample: int = 1
+    camera: Camera,
+    u0: int,
+    v0: int,
+    width: int,
+    height: int,
+    *,
+    supersample: int = 1,
+    window: int | None = None,
 ) -> Crop:
     """Rays of the pixels u0 ≤ u < u0 + width, v0 ≤ v < v0 + height of `camera`.
 
     With `supersample` = s, each pixel is sampled on an s × s grid of sub-pixel points
-    (centred on the pixel), each with a footprint of 1/s pixel.
+    (centred on the pixel), each with a footprint of 1/s pixel. `window`: see `Crop`
+    (`window_for` gives a safe size).
     """
     width, height, supersample = int(width), int(height), int(supersample)
     if width <= 0 or height <= 0:
@@ -161,6 +207,24 @@ def make_crop(
         )
     if supersample < 1:
         raise ValueError(f"`make_crop(supersample={supersample})` must be ≥ 1")
+    origin, d, du, dv, ok = _crop_rays(camera, int(u0), int(v0), width, height, supersample)
+    return Crop(
+        origin=origin,
+        dirs=d,
+        du=du,
+        dv=dv,
+        ok=ok,
+        u0=int(u0),
+        v0=int(v0),
+        supersample=supersample,
+        window=None if window is None else int(window),
+    )
+
+
+# Compiled once per crop size (the position is an argument): run eagerly, the
+# undistortion's Newton loop dispatches op by op and a 64 × 64 crop takes seconds.
+@functools.partial(jax.jit, static_argnums=(3, 4, 5))
+def _crop_rays(camera: Camera, u0, v0, width: int, height: int, supersample: int):
     dtype = camera.fx.dtype
     offs = (jnp.arange(supersample, dtype=dtype) + 0.5) / supersample - 0.5
     ou, ov = jnp.meshgrid(offs, offs, indexing="xy")
@@ -190,16 +254,54 @@ def make_crop(
         (jnp.tile(jnp.array([0.0, scale], dtype), (flat.shape[0], 1)),),
     )[1]
     shp = (height, width, supersample * supersample)
-    return Crop(
-        origin=camera.center,
-        dirs=d.reshape(*shp, 3),
-        du=du.reshape(*shp, 3),
-        dv=dv.reshape(*shp, 3),
-        ok=ok.reshape(shp),
-        u0=int(u0),
-        v0=int(v0),
-        supersample=supersample,
+    return (
+        camera.center,
+        d.reshape(*shp, 3),
+        du.reshape(*shp, 3),
+        dv.reshape(*shp, 3),
+        ok.reshape(shp),
     )
+
+
+def window_for(
+    camera: Camera,
+    target: DotTarget,
+    D: Float[ArrayLike, "*N 3"],
+    *,
+    margin_px: float = 3.0,
+    multiple: int = 4,
+) -> int:
+    """A safe `Crop.window` for a dot of `target` at the positions D (concrete values).
+
+    The largest projected radius of the dot over the positions (through the full camera
+    model, any tilt: a sphere of the dot's radius bounds it), plus the anti-aliasing
+    footprint and `margin_px` for the approximate centre, rounded up to a multiple of
+    `multiple` (few distinct sizes, few recompilations). Called outside jit.
+    """
+    D = np.asarray(D, dtype=float).reshape(-1, 3)
+    g = np.linspace(-1.0, 1.0, 5)
+    e = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    e = e[np.linalg.norm(e, axis=-1) > 0]
+    e = e / np.linalg.norm(e, axis=-1, keepdims=True)
+    rad = float(target.radius_mm)
+    pts = D[:, None, :] + rad * e[None]
+    uv_c = np.asarray(_project(camera, jnp.asarray(D)))
+    uv_e = np.asarray(_project(camera, jnp.asarray(pts)))
+    r_px = float(np.nanmax(np.linalg.norm(uv_e - uv_c[:, None, :], axis=-1)))
+    if not np.isfinite(r_px):
+        raise ValueError(
+            "`window_for`: a position projects to no finite pixel (behind the camera?)"
+        )
+    # The window is centred on the rounded centre: ±(size − 1)/2 − ½ must hold the radius,
+    # the half-diagonal footprint (√2/2 px) and the margin.
+    need = 2.0 * (r_px + 0.5 * math.sqrt(2.0) + margin_px + 0.5) + 1.0
+    m = max(1, int(multiple))
+    return int(m * math.ceil(need / m))
+
+
+@jax.jit
+def _project(camera: Camera, X):
+    return camera.project(X)
 
 
 def moment_times(moments: int) -> np.ndarray:
@@ -241,30 +343,256 @@ def substep_poses(
     return W @ r, W @ D
 
 
+# ----------------------------------------------------------------------------- kernel
+# The per-pixel work is written as scalar-coefficient arithmetic on separate component
+# planes (9, S, H, W) — no small matmuls, no trailing axis of 3 — so that XLA fuses the
+# whole ray–plane intersection and coverage into one elementwise loop over pixels, with
+# the image width as the vectorised (minor) axis.
+
+
+def _ray_planes(crop: Crop) -> tuple[Float[Array, "9 S H W"], Bool[Array, "S H W"]]:
+    planes = jnp.concatenate([crop.dirs, crop.du, crop.dv], axis=-1)  # (H, W, S, 9)
+    return jnp.transpose(planes, (3, 2, 0, 1)), jnp.transpose(crop.ok, (2, 0, 1))
+
+
+def _pose_frame(origin, r, D):
+    """R(r) and the camera centre in the target frame, o = Rᵀ (C − D)."""
+    Rm = euler_to_matrix(r)
+    c = origin - D
+    o = [Rm[0, j] * c[0] + Rm[1, j] * c[1] + Rm[2, j] * c[2] for j in range(3)]
+    return Rm, o
+
+
+def _intersect(planes, ok, Rm, o):
+    """Component form of `intersect_plane`: (px, py, pux, puy, pvx, pvy, valid)."""
+
+    def rt(x, y, z, j):  # (Rᵀ v)_j
+        return Rm[0, j] * x + Rm[1, j] * y + Rm[2, j] * z
+
+    dx, dy, dz, ux, uy, uz, vx, vy, vz = planes
+    ex, ey, ez = (rt(dx, dy, dz, j) for j in range(3))
+    good = jnp.abs(ez) > 1e-9
+    k = 1.0 / jnp.where(good, ez, 1.0)
+    s = -o[2] * k
+    valid = good & (s > 0) & ok
+    # Invalid rays keep finite placeholder values (s = 0), so gradients stay finite.
+    s = jnp.where(valid, s, 0.0)
+    px = o[0] + s * ex
+    py = o[1] + s * ey
+    # p(d) = o − o_z d / d_z  ⇒  dp = s (dd − d · dd_z / d_z), for dd = ∂d/∂u and ∂d/∂v.
+    wu = rt(ux, uy, uz, 2) * k
+    wv = rt(vx, vy, vz, 2) * k
+    pux = s * (rt(ux, uy, uz, 0) - ex * wu)
+    puy = s * (rt(ux, uy, uz, 1) - ey * wu)
+    pvx = s * (rt(vx, vy, vz, 0) - ex * wv)
+    pvy = s * (rt(vx, vy, vz, 1) - ey * wv)
+    return px, py, pux, puy, pvx, pvy, valid
+
+
+def _trapezoid_parts(x, a, b):
+    """Shared part of the trapezoid CDF: g(−|x|), z1, z2, hi, lo, 1/(2 hi lo)."""
+    a_hi = a >= b
+    hi = jnp.where(a_hi, a, b)
+    mn = jnp.where(a_hi, b, a)
+    lo = jnp.maximum(mn, 1e-3)  # → the linear ramp of an axis-aligned edge
+    # By symmetry, F(x) = 1 − F(−x): evaluate the lower half only, where two of the four
+    # quadratic pieces vanish and nothing cancels (the four-term form loses ~1e-11 to
+    # cancellation deep inside the dot when lo is small).
+    y = -jnp.abs(x)
+    z1 = jnp.maximum(y + 0.5 * (hi + lo), 0.0)
+    z2 = jnp.maximum(y + 0.5 * (hi - lo), 0.0)
+    inv = 1.0 / (2.0 * hi * lo)
+    return (z1 * z1 - z2 * z2) * inv, z1, z2, hi, lo, mn, a_hi, inv
+
+
+def _trapezoid_cdf(x, a, b):
+    """P(a·U1 + b·U2 < x), U1, U2 ~ U(−½, ½), a, b ≥ 0, a² + b² = 1 (see `pixel_coverage`).
+
+    The CDF of the sum is a trapezoid's integral: quadratic on the ramps of width lo at
+    both ends, linear between.
+    """
+    g = _trapezoid_parts(x, a, b)[0]
+    return jnp.clip(jnp.where(x > 0, 1.0 - g, g), 0.0, 1.0)
+
+
+def _trapezoid_cdf_grad(x, a, b):
+    """`_trapezoid_cdf` and its partial derivatives ∂/∂x, ∂/∂a, ∂/∂b, written out."""
+    g, z1, z2, hi, lo, mn, a_hi, inv = _trapezoid_parts(x, a, b)
+    upper = x > 0
+    f = jnp.where(upper, 1.0 - g, g)
+    # g(y) = (z1² − z2²) / (2 hi lo), z1 = y + (hi + lo)/2, z2 = y + (hi − lo)/2 (≥ 0 parts)
+    f_x = 2.0 * (z1 - z2) * inv  # the same for both halves: d/dx [1 − g(−x)] = g′(−x)
+    g_hi = (z1 - z2) * inv - g / hi
+    g_lo = jnp.where(mn < 1e-3, 0.0, (z1 + z2) * inv - g / lo)
+    sgn = jnp.where(upper, -1.0, 1.0)
+    inside = (f > 0.0) & (f < 1.0)  # the clip: flat beyond [0, 1]
+    f_x = jnp.where(inside, f_x, 0.0)
+    f_hi = jnp.where(inside, sgn * g_hi, 0.0)
+    f_lo = jnp.where(inside, sgn * g_lo, 0.0)
+    return (
+        jnp.clip(f, 0.0, 1.0),
+        f_x,
+        jnp.where(a_hi, f_hi, f_lo),
+        jnp.where(a_hi, f_lo, f_hi),
+    )
+
+
+def _pose_natural(origin, r, D):
+    """R(r), o = Rᵀ (C − D), and T (6 × 6) = ∂(o, ω)/∂(r, D).
+
+    ω is the rotation increment in the target frame, Rᵀ δR = [ω]×: it turns every ray
+    direction e = Rᵀ d into e + e × ω, so its derivatives are permutations of e's
+    components — no trigonometry per pixel.
+    """
+    x = jnp.concatenate([r, D])
+
+    def f(x):
+        Rm = euler_to_matrix(x[:3])
+        c = origin - x[3:]
+        return Rm, Rm.T @ c
+
+    Rm, o = f(x)
+    dR, do = jax.jacfwd(f)(x)  # (3, 3, 6), (3, 6)
+    Om = jnp.einsum("ij,ikl->jkl", Rm, dR)  # Rᵀ ∂R, skew-symmetric
+    w = jnp.stack([Om[2, 1], Om[0, 2], Om[1, 0]])
+    return Rm, [o[0], o[1], o[2]], jnp.concatenate([do, w], axis=0)
+
+
+def _coverage_kernel_jac(planes, ok, origin, radius, r, D):
+    """Box-edge coverage and its pose Jacobian, (S, h, w) planes → (h, w), (6, h, w).
+
+    Forward-mode by hand: the derivative of the coverage with respect to the plane
+    quantities (p, p_u, p_v) once per pixel, then along the five natural directions
+    (δo and the rotation ω about the target's x and y axes; the spin about its normal
+    leaves a circle unchanged, exactly), mapped to (r, D) by the per-sample T.
+    """
+    Rm, o, T = _pose_natural(origin, r, D)
+
+    def rt(x, y, z, j):  # (Rᵀ v)_j
+        return Rm[0, j] * x + Rm[1, j] * y + Rm[2, j] * z
+
+    dx, dy, dz, ux, uy, uz, vx, vy, vz = planes
+    e0, e1, e2 = (rt(dx, dy, dz, j) for j in range(3))
+    good = jnp.abs(e2) > 1e-9
+    k = 1.0 / jnp.where(good, e2, 1.0)
+    s = -o[2] * k
+    valid = good & (s > 0) & ok
+    s = jnp.where(valid, s, 0.0)
+    wu = rt(ux, uy, uz, 2) * k
+    wv = rt(vx, vy, vz, 2) * k
+    mux = rt(ux, uy, uz, 0) - e0 * wu  # p_u = s · mu
+    muy = rt(ux, uy, uz, 1) - e1 * wu
+    mvx = rt(vx, vy, vz, 0) - e0 * wv
+    mvy = rt(vx, vy, vz, 1) - e1 * wv
+    px = o[0] + s * e0
+    py = o[1] + s * e1
+    pux, puy, pvx, pvy = s * mux, s * muy, s * mvx, s * mvy
+    rho2 = px * px + py * py
+    pos = rho2 > 0
+    rho = jnp.where(pos, jnp.sqrt(jnp.where(pos, rho2, 1.0)), 0.0)
+    inv_rho = jnp.where(pos, 1.0 / jnp.where(pos, rho, 1.0), 0.0)
+    A = px * pux + py * puy
+    B = px * pvx + py * pvy
+    G2 = A * A + B * B
+    ok_g = G2 > 0
+    ig = 1.0 / jnp.sqrt(jnp.where(ok_g, G2, 1.0))
+    Cu = px * puy - py * pux  # ρ · (tangent · p_u), the edge's along-direction footprint
+    Cv = px * pvy - py * pvx
+    E = Cu * Cu + Cv * Cv
+    kap = 1.0 / (24.0 * radius)
+    xd = (radius - rho) * rho * ig - kap * E * ig * inv_rho  # see `_coverage_kernel`
+    f, f_x, f_a, f_b = _trapezoid_cdf_grad(xd, jnp.abs(A) * ig, jnp.abs(B) * ig)
+    live = valid & ok_g
+    # Back to (ρ, A, B, Cu, Cv), then to (p, p_u, p_v).
+    ig2 = ig * ig
+    Q = (f_a * jnp.sign(A) * B - f_b * jnp.sign(B) * A) * ig2 * ig
+    c_rho = f_x * ((radius - 2.0 * rho) * ig + kap * E * ig * inv_rho * inv_rho)
+    c_A = -f_x * xd * ig2 * A + Q * B
+    c_B = -f_x * xd * ig2 * B - Q * A
+    c_Cu = -2.0 * f_x * kap * Cu * ig * inv_rho
+    c_Cv = -2.0 * f_x * kap * Cv * ig * inv_rho
+    g_px = c_rho * px * inv_rho + c_A * pux + c_B * pvx + c_Cu * puy + c_Cv * pvy
+    g_py = c_rho * py * inv_rho + c_A * puy + c_B * pvy - c_Cu * pux - c_Cv * pvx
+    g_pux = c_A * px - c_Cu * py
+    g_puy = c_A * py + c_Cu * px
+    g_pvx = c_B * px - c_Cv * py
+    g_pvy = c_B * py + c_Cv * px
+    U = g_pux * e0 + g_puy * e1
+    V = g_pvx * e0 + g_pvy * e1
+    sig = g_px * e0 + g_py * e1 + g_pux * mux + g_puy * muy + g_pvx * mvx + g_pvy * mvy
+    sk = s * k
+    se2 = s * e2
+    nat = (
+        g_px,  # δo_x
+        g_py,  # δo_y
+        -k * sig,  # δo_z: ds = −k
+        sk * (e1 * sig + muy * U + mvy * V) + se2 * g_py,  # ω_x: δe = (0, e2, −e1)
+        -sk * (e0 * sig + mux * U + mvx * V) - se2 * g_px,  # ω_y: δe = (−e2, 0, e0)
+        # ω_z (about the normal) turns e alone; turning e and o together changes
+        # nothing for a circle, so this is minus the effect of turning o: o × ẑ.
+        g_py * o[0] - g_px * o[1],
+    )
+    # Six planes (6, S, h, w): the pixel axis stays the minor, vectorised one.
+    blk = jnp.stack(
+        [jnp.where(live, sum(n * T[q, j] for q, n in enumerate(nat)), 0.0) for j in range(6)]
+    )
+    cov = jnp.where(live, f, 0.0)
+    return jnp.mean(cov, axis=0), jnp.mean(blk, axis=1)
+
+
+def _coverage_kernel(planes, ok, origin, radius, r, D, edge: str):
+    """Mean coverage over the S sub-pixel samples, (S, h, w) planes → (h, w)."""
+    Rm, o = _pose_frame(origin, r, D)
+    px, py, pux, puy, pvx, pvy, valid = _intersect(planes, ok, Rm, o)
+    rho2 = px * px + py * py
+    if edge == "hard":
+        cov = jnp.where(valid & (rho2 < radius * radius), 1.0, 0.0).astype(px.dtype)
+    else:
+        # NaN-safe shims: the gradient of sqrt at the dot's centre is never needed, and
+        # a zero footprint gradient only occurs on invalid rays.
+        rho = jnp.where(rho2 > 0, jnp.sqrt(jnp.where(rho2 > 0, rho2, 1.0)), 0.0)
+        # ∇_uv sd = (p · p_u, p · p_v) / ρ; (A, B) is that times ρ, which cancels below.
+        A = px * pux + py * puy
+        B = px * pvx + py * pvy
+        G2 = A * A + B * B
+        ok_g = G2 > 0
+        inv_g = 1.0 / jnp.sqrt(jnp.where(ok_g, G2, 1.0))
+        # Distance inside the edge in pixels: −sd / |∇_uv sd| = (R − ρ) ρ / |(A, B)|, less
+        # the edge's curvature correction: across the pixel footprint P = [p_u p_v] the
+        # circle bends away from its tangent by (tᵀ P U)² / 2R (U the offset in the
+        # pixel), on average |Pᵀ t|² / 24R, which moves the straight edge inwards by that
+        # over |∇ sd| pixels. It removes the chord-versus-arc error (~1/(24 R_px) of a
+        # pixel, ≈ 0.5 % of the contrast for a 12 px dot); with ρ |Pᵀ t| = Cu, Cv below.
+        Cu = px * puy - py * pux
+        Cv = px * pvy - py * pvx
+        inv_rho = jnp.where(rho2 > 0, 1.0 / jnp.where(rho2 > 0, rho, 1.0), 0.0)
+        x = (radius - rho) * rho * inv_g - (Cu * Cu + Cv * Cv) * inv_g * inv_rho / (24.0 * radius)
+        cov = _trapezoid_cdf(x, jnp.abs(A) * inv_g, jnp.abs(B) * inv_g)
+        cov = jnp.where(valid & ok_g, cov, 0.0)
+    return jnp.mean(cov, axis=0)
+
+
+def _check_edge(edge: str):
+    if edge not in ("box", "hard"):
+        raise ValueError(f"`edge={edge!r}` must be 'box' or 'hard'")
+
+
 def intersect_plane(crop: Crop, r: Float[ArrayLike, "3"], D: Float[ArrayLike, "3"]):
     """Where each ray of `crop` meets the target plane at pose (r, D), in target mm.
 
-    Returns (p, p_u, p_v, valid): the hit point (X, Y) on the plane (…, 2), its
+    Returns (p, p_u, p_v, valid): the hit point (X, Y) on the plane (H, W, S, 2), its
     derivatives with respect to the pixel coordinates, and whether the ray meets the
     plane in front of the camera (rays parallel to the plane or hitting it behind the
     camera are invalid, with finite placeholder values so gradients stay finite).
     """
-    Rm = euler_to_matrix(jnp.asarray(r))
-    o = Rm.T @ (crop.origin - jnp.asarray(D))  # camera centre in the target frame
-    d = crop.dirs @ Rm  # Rᵀ d for every ray
-    du = crop.du @ Rm
-    dv = crop.dv @ Rm
-    dz = d[..., 2]
-    good_dz = jnp.abs(dz) > 1e-9
-    dz_safe = jnp.where(good_dz, dz, 1.0)
-    s = -o[2] / dz_safe
-    valid = good_dz & (s > 0) & crop.ok
-    s = jnp.where(valid, s, 0.0)
-    p = o[:2] + s[..., None] * d[..., :2]
-    # p(d) = o − o_z d / d_z  ⇒  dp = s (dd − d · dd_z / d_z)
-    p_u = s[..., None] * (du[..., :2] - d[..., :2] * (du[..., 2] / dz_safe)[..., None])
-    p_v = s[..., None] * (dv[..., :2] - d[..., :2] * (dv[..., 2] / dz_safe)[..., None])
-    return p, p_u, p_v, valid
+    planes, ok = _ray_planes(crop)
+    Rm, o = _pose_frame(crop.origin, jnp.asarray(r), jnp.asarray(D))
+    px, py, pux, puy, pvx, pvy, valid = _intersect(planes, ok, Rm, o)
+
+    def back(x, y):  # (S, H, W) pair → (H, W, S, 2)
+        return jnp.transpose(jnp.stack([x, y], axis=-1), (1, 2, 0, 3))
+
+    return back(px, py), back(pux, puy), back(pvx, pvy), jnp.transpose(valid, (1, 2, 0))
 
 
 def pixel_coverage(dist_px, a, b):
@@ -275,18 +603,7 @@ def pixel_coverage(dist_px, a, b):
     fraction is P(a·U1 + b·U2 < −dist_px) for U1, U2 ~ U(−½, ½): the CDF of a trapezoid,
     piecewise quadratic, exact for a straight edge.
     """
-    hi = jnp.maximum(a, b)
-    lo = jnp.maximum(jnp.minimum(a, b), 1e-3)  # → the linear ramp of an axis-aligned edge
-    x = -dist_px
-    h1 = 0.5 * (hi + lo)
-    h2 = 0.5 * (hi - lo)
-
-    def q(z):
-        z = jnp.maximum(z, 0.0)
-        return 0.5 * z * z
-
-    f = (q(x + h1) - q(x + h2) - q(x - h2) + q(x - h1)) / (hi * lo)
-    return jnp.clip(f, 0.0, 1.0)
+    return _trapezoid_cdf(-dist_px, a, b)
 
 
 def sharp_coverage(
@@ -299,32 +616,133 @@ def sharp_coverage(
 ) -> Float[Array, "H W"]:
     """Coverage of each pixel by the dot at one pose: g of eq. 18 before photometry.
 
+    Evaluated at every pixel of the crop (`crop.window` is for `mean_coverage`).
     edge="box": exact area coverage of each (sub-)pixel by the locally straight edge
     (smooth in the pose; the default). edge="hard": 1 inside, 0 outside at each sample
     point (for high-fidelity ground truth with many supersamples).
     """
-    p, p_u, p_v, valid = intersect_plane(crop, r, D)
-    sd = target.signed_distance(p)
-    if edge == "hard":
-        cov = jnp.where(valid & (sd < 0), 1.0, 0.0)
-    elif edge == "box":
-        rho2 = jnp.sum(p * p, axis=-1)
-        rho = jnp.sqrt(jnp.where(rho2 > 0, rho2, 1.0))
-        n = p / rho[..., None]
-        gu = jnp.sum(n * p_u, axis=-1)  # ∂ sd / ∂ u (mm per pixel)
-        gv = jnp.sum(n * p_v, axis=-1)
-        g2 = gu * gu + gv * gv
-        g = jnp.sqrt(jnp.where(g2 > 0, g2, 1.0))
-        dist_px = sd / g
-        cov = pixel_coverage(dist_px, jnp.abs(gu) / g, jnp.abs(gv) / g)
-        cov = jnp.where(valid & (g2 > 0), cov, 0.0)
-    else:
-        raise ValueError(f"`edge={edge!r}` must be 'box' or 'hard'")
-    return jnp.mean(cov, axis=-1)
+    _check_edge(edge)
+    planes, ok = _ray_planes(crop)
+    r = jnp.asarray(r)
+    D = jnp.asarray(D)
+    return _coverage_kernel(planes, ok, crop.origin, target.radius_mm, r, D, edge)
+
+
+# ----------------------------------------------------------------------------- windows
+def _window_shape(crop: Crop) -> tuple[int, int]:
+    h, w = crop.shape
+    if crop.window is None:
+        return h, w
+    return min(int(crop.window), h), min(int(crop.window), w)
+
+
+def _window_starts(crop: Crop, D_sub, wh: int, ww: int):
+    """Top-left (row, col) of each sub-sample's window, centred on the dot's projection.
+
+    The projection uses the crop's own rays: with distortion undone, a pixel's coordinate
+    is linear in its ray direction (u = a · d for a pinhole), so a least-squares fit of
+    (u, v, 1) on the pixel-centre rays gives P with (u z, v z, z) ≈ P (X − C) across the
+    crop, to a fraction of a pixel. Integer positions: no derivative flows through them.
+    """
+    h, w = crop.shape
+    if (wh, ww) == (h, w):
+        z = jnp.zeros(D_sub.shape[0], jnp.int32)
+        return z, z
+    d = jax.lax.stop_gradient(jnp.mean(crop.dirs, axis=2)).reshape(-1, 3)
+    rows, cols = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    rhs = np.stack([cols.ravel(), rows.ravel(), np.ones(h * w)], axis=-1).astype(d.dtype)
+    # Normal equations, columns scaled to unit norm for conditioning (3 × 3, well posed:
+    # the rays span a cone, not a plane through the origin).
+    sc = 1.0 / jnp.sqrt(jnp.sum(d * d, axis=0))
+    ds = d * sc
+    P = (jnp.linalg.solve(ds.T @ ds, ds.T @ jnp.asarray(rhs)) * sc[:, None]).T  # (3, 3)
+    q = (jax.lax.stop_gradient(D_sub) - jax.lax.stop_gradient(crop.origin)) @ P.T
+    zq = q[:, 2]
+    front = jnp.isfinite(zq) & (zq > 1e-9)
+    zq = jnp.where(front, zq, 1.0)
+    uc = jnp.where(front, q[:, 0] / zq, 0.5 * (w - 1))
+    vc = jnp.where(front, q[:, 1] / zq, 0.5 * (h - 1))
+    big = 4.0 * (h + w)  # keep the float → int conversion in range
+    i0 = jnp.round(jnp.clip(vc, -big, big) - 0.5 * (wh - 1))
+    j0 = jnp.round(jnp.clip(uc, -big, big) - 0.5 * (ww - 1))
+    i0 = jnp.clip(i0, 0, h - wh).astype(jnp.int32)
+    j0 = jnp.clip(j0, 0, w - ww).astype(jnp.int32)
+    return i0, j0
+
+
+def _chunk_size(m: int, most: int) -> int:
+    """The largest divisor of m that is ≤ most: sub-samples evaluated together."""
+    return next(c for c in range(min(m, most), 0, -1) if m % c == 0)
+
+
+def _sweep(crop: Crop, target: DotTarget, r_sub, D_sub, edge: str, *, jac=False, each=False):
+    """Evaluate every sub-sample in its window and place the results in the crop.
+
+    Returns (Σ_k cov_k (H, W), J (M, 6, H, W) or None, cov (M, H, W) or None): the sum
+    over sub-samples, with jac=True each sample's pose Jacobian block, with each=True
+    each sample's coverage. A `lax.scan` over chunks of a few sub-samples keeps every
+    intermediate of the kernel in cache and places windows in place
+    (dynamic_update_slice): the gather/scatter forms of the same thing are several
+    times slower on CPU.
+    """
+    h, w = crop.shape
+    wh, ww = _window_shape(crop)
+    planes, ok = _ray_planes(crop)
+    m = r_sub.shape[0]
+    i0, j0 = _window_starts(crop, D_sub, wh, ww)
+    # Measured on 2 CPU cores, 64 sub-samples of a 36 × 36 window: one sample a step is
+    # fastest for the image; the Jacobian wants a few (one a step copies J each step).
+    c = _chunk_size(m, 4 if jac else 1)
+    n = m // c
+    dtype = planes.dtype
+    z = jnp.zeros((), jnp.int32)
+    origin, radius = crop.origin, target.radius_mm
+
+    def window(i, j):
+        pw = jax.lax.dynamic_slice(planes, (z, z, i, j), planes.shape[:2] + (wh, ww))
+        okw = jax.lax.dynamic_slice(ok, (z, i, j), ok.shape[:1] + (wh, ww))
+        return pw, okw
+
+    def body(carry, x):
+        acc, J, C = carry
+        rr, DD, ii, jj, kk = x
+        pw, okw = jax.vmap(window)(ii, jj)
+        if jac:
+            kern = lambda p, k, r, D: _coverage_kernel_jac(p, k, origin, radius, r, D)  # noqa: E731
+            cov, blk = jax.vmap(kern)(pw, okw, rr, DD)
+        else:
+            kern = lambda p, k, r, D: _coverage_kernel(p, k, origin, radius, r, D, edge)  # noqa: E731
+            cov = jax.vmap(kern)(pw, okw, rr, DD)
+        for q in range(c):
+            at = (ii[q], jj[q])
+            acc = jax.lax.dynamic_update_slice(
+                acc, jax.lax.dynamic_slice(acc, at, (wh, ww)) + cov[q], at
+            )
+            if jac:
+                J = jax.lax.dynamic_update_slice(J, blk[q][None], (kk[q], z) + at)
+            if each:
+                C = jax.lax.dynamic_update_slice(C, cov[q][None], (kk[q],) + at)
+        return (acc, J, C), None
+
+    xs = (
+        r_sub.reshape(n, c, 3),
+        D_sub.reshape(n, c, 3),
+        i0.reshape(n, c),
+        j0.reshape(n, c),
+        jnp.arange(m, dtype=jnp.int32).reshape(n, c),
+    )
+    init = (
+        jnp.zeros((h, w), dtype),
+        jnp.zeros((m, 6, h, w), dtype) if jac else None,
+        jnp.zeros((m, h, w), dtype) if each else None,
+    )
+    (acc, J, C), _ = jax.lax.scan(body, init, xs)
+    return acc, J, C
 
 
 def _coverage_samples(crop, target, r_sub, D_sub, edge):
-    return jax.vmap(lambda r, D: sharp_coverage(crop, target, r, D, edge=edge))(r_sub, D_sub)
+    """Every sub-sample's full-crop coverage (M, H, W)."""
+    return _sweep(crop, target, r_sub, D_sub, edge, each=True)[2]
 
 
 def sample_jacobian(
@@ -333,50 +751,63 @@ def sample_jacobian(
     """Each sub-sample's coverage and its 6-column Jacobian block ∂cov/∂(r, D).
 
     Sub-sample k's image depends on its own pose only, so the Jacobian of the mean image
-    is these blocks side by side (divided by M): 6 forward-mode tangents per pose, vmapped,
-    instead of one render per parameter.
+    is these blocks side by side (divided by M). Each block is computed in closed form
+    (`_coverage_kernel_jac`: the chain rule written out per pixel, equal to forward-mode
+    AD to rounding) instead of one render per parameter. With `crop.window` set, only
+    each sample's window is evaluated; the rest of the blocks is exactly zero.
     """
+    r_sub = jnp.asarray(r_sub)
+    D_sub = jnp.asarray(D_sub)
+    _, J, C = _sweep(crop, target, r_sub, D_sub, "box", jac=True, each=True)
+    return C, jnp.moveaxis(J, 1, -1)
 
-    def one(r, D):
-        f = lambda x: sharp_coverage(crop, target, x[:3], x[3:])  # noqa: E731
-        x = jnp.concatenate([r, D])
-        cov, jvp = jax.vmap(lambda v: jax.jvp(f, (x,), (v,)), out_axes=(None, -1))(
-            jnp.eye(6, dtype=x.dtype)
-        )
-        return cov, jvp
 
-    return jax.vmap(one)(r_sub, D_sub)
+def _mean_coverage_primal(crop, target, r_sub, D_sub, edge):
+    return _sweep(crop, target, r_sub, D_sub, edge)[0] / r_sub.shape[0]
 
 
 @jax.custom_jvp
 def _mean_coverage_fast(crop, target, r_sub, D_sub):
-    return jnp.mean(_coverage_samples(crop, target, r_sub, D_sub, "box"), axis=0)
+    return _mean_coverage_primal(crop, target, r_sub, D_sub, "box")
+
+
+def _is_zero(t):
+    return isinstance(t, jax.custom_derivatives.SymbolicZero)
 
 
 def _mean_coverage_fast_jvp(primals, tangents):
     crop, target, r_sub, D_sub = primals
     dcrop, dtarget, dr, dD = tangents
-    cov, blocks = sample_jacobian(crop, target, r_sub, D_sub)
     m = r_sub.shape[0]
-    dpose = jnp.concatenate([dr, dD], axis=-1)  # (M, 6)
-    out = jnp.mean(cov, axis=0)
-    tangent = jnp.einsum("mhwk,mk->hw", blocks, dpose) / m
+    if _is_zero(dr) and _is_zero(dD):
+        out = _mean_coverage_primal(crop, target, r_sub, D_sub, "box")
+        tangent = jnp.zeros_like(out)
+    else:
+        acc, J, _ = _sweep(crop, target, r_sub, D_sub, "box", jac=True)
+        out = acc / m
+        dr = jnp.zeros_like(r_sub) if _is_zero(dr) else dr
+        dD = jnp.zeros_like(D_sub) if _is_zero(dD) else dD
+        dpose = jnp.concatenate([dr, dD], axis=-1)  # (M, 6)
+        # One contraction over (sample, pose column). Under jacfwd / vmap of this rule the
+        # blocks are primal-only, computed once; only this product carries the batch of
+        # tangents, and it becomes one matrix product (H·W, 6M) @ (6M, batch).
+        h, w = crop.shape
+        tangent = (dpose.reshape(-1) @ J.reshape(6 * m, h * w)).reshape(h, w) / m
     # The camera and target enter through the plain forward-mode rule; with
     # symbolic_zeros their (usual) zero tangents cost nothing.
-    if not all(
-        isinstance(t, jax.custom_derivatives.SymbolicZero)
-        for t in jax.tree.leaves(
-            (dcrop, dtarget), is_leaf=lambda x: isinstance(x, jax.custom_derivatives.SymbolicZero)
-        )
-    ):
-        inst = lambda t, p: (
-            jnp.zeros_like(p) if isinstance(t, jax.custom_derivatives.SymbolicZero) else t
-        )  # noqa: E731
-        leaf = lambda x: isinstance(x, jax.custom_derivatives.SymbolicZero)  # noqa: E731
-        dcrop_i = jax.tree.map(inst, dcrop, crop, is_leaf=leaf)
-        dtarget_i = jax.tree.map(inst, dtarget, target, is_leaf=leaf)
+    if not all(_is_zero(t) for t in jax.tree.leaves((dcrop, dtarget), is_leaf=_is_zero)):
+
+        def inst(t, p):
+            if not _is_zero(t):
+                return t
+            if jnp.issubdtype(jnp.result_type(p), jnp.inexact):
+                return jnp.zeros_like(p)
+            return np.zeros(jnp.shape(p), jax.dtypes.float0)  # e.g. the crop's `ok` mask
+
+        dcrop_i = jax.tree.map(inst, dcrop, crop, is_leaf=_is_zero)
+        dtarget_i = jax.tree.map(inst, dtarget, target, is_leaf=_is_zero)
         _, t2 = jax.jvp(
-            lambda c, tg: jnp.mean(_coverage_samples(c, tg, r_sub, D_sub, "box"), axis=0),
+            lambda c, tg: _mean_coverage_primal(c, tg, r_sub, D_sub, "box"),
             (crop, target),
             (dcrop_i, dtarget_i),
         )
@@ -399,13 +830,15 @@ def mean_coverage(
 
     With edge="box" the derivative with respect to the poses is assembled from the
     per-sample blocks of `sample_jacobian` (a `jax.custom_jvp`); it equals plain
-    forward/reverse-mode AD to rounding.
+    forward/reverse-mode AD to rounding. With `crop.window` set, each sample is evaluated
+    only in its window (equal to the full evaluation when the window holds the dot).
     """
+    _check_edge(edge)
     r_sub = jnp.asarray(r_sub)
     D_sub = jnp.asarray(D_sub)
     if edge == "box":
         return _mean_coverage_fast(crop, target, r_sub, D_sub)
-    return jnp.mean(_coverage_samples(crop, target, r_sub, D_sub, edge), axis=0)
+    return _mean_coverage_primal(crop, target, r_sub, D_sub, edge)
 
 
 def sharp_image(
