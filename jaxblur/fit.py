@@ -25,18 +25,28 @@ predicts (E‖e_i‖ for e ~ N(0, Σ), averaged over moments, by a fixed-seed Mo
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import Literal
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
 from .camera import StereoRig
 from .path import PathModel, make_path_model
-from .render import Crop, DotTarget, make_crop, mean_coverage, sample_matrix, substeps_for
+from .render import (
+    Crop,
+    DotTarget,
+    make_crop,
+    mean_coverage,
+    sample_matrix,
+    substeps_for,
+    window_for,
+)
 
 __all__ = [
     "FitConfig",
@@ -204,7 +214,11 @@ def prepare_problem(
             raise ValueError(
                 f"crop window {(u0, v0, w, h)} does not lie inside the image {img.shape}"
             )
-        crop = make_crop(cam, u0, v0, w, h)
+        # Evaluate each sub-sample only in a window around the dot's projected centre
+        # (exact while the window holds the dot; sized from the initial path with a margin
+        # for the fit's moves): a 64×64 crop holds a ~25 px dot, so this is ~3× less work.
+        win = window_for(cam, target, D0, margin_px=6.0)
+        crop = make_crop(cam, u0, v0, w, h, window=win if win < min(w, h) else None)
         b0, s0 = estimate_noise(sub)
         wt = np.full(sub.shape, 1.0 / s0)
         if levels is not None:
@@ -304,7 +318,12 @@ def _residuals(z, problem: FitProblem):
 def _solve_z(problem: FitProblem, config: FitConfig):
     z0 = _pack(problem.cD0, problem.cr0, problem.phot0, problem)
     if config.solver == "optimistix":
-        solver = optx.LevenbergMarquardt(rtol=config.rtol, atol=config.atol)
+        # Normal equations with Cholesky: the damped JᵀJ + λI is well conditioned after
+        # the parameter scaling, and is ~2× faster per step here than QR of the stacked
+        # (J; √λ I) that optimistix uses by default.
+        solver = optx.LevenbergMarquardt(
+            rtol=config.rtol, atol=config.atol, linear_solver=lx.Normal(lx.Cholesky())
+        )
         sol = optx.least_squares(
             lambda z, p: _residuals(z, p),
             solver,
@@ -314,7 +333,12 @@ def _solve_z(problem: FitProblem, config: FitConfig):
             throw=False,
         )
         return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
-    import jaxopt
+    with warnings.catch_warnings():
+        # jaxopt ≥ 0.8.5 warns on import that it is unmaintained; it is a deliberate,
+        # optional comparison solver here, and the warning would fail every run under
+        # `-W error` (the test suite's setting).
+        warnings.filterwarnings("ignore", "JAXopt is no longer maintained", DeprecationWarning)
+        import jaxopt
 
     # Materialised Jacobian (jacfwd through the renderer's block custom_jvp) and QR, as
     # optimistix does; jaxopt's default (matrix-free CG) is ~30× slower here.
