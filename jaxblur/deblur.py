@@ -21,6 +21,15 @@ weights) together with its transpose in the same form, so that both R x and Rᵀ
 column sums Σ_s r_si² of eq. (11) are computed exactly from the merged entries. Operators are
 built eagerly (the sparsity pattern sets array sizes); the solve jits and vmaps, over factors
 and, after :func:`stack_operators`, over crops.
+
+Many relaxation factors: pass them to :func:`sirt_deblur` as a 1-D ``omega``. The F iterates
+are then one (texels, F) array, factor axis last, and each stored entry of R is one gather of
+a contiguous row of F values (the F factors ride in SIMD lanes) instead of F scalar gathers,
+which is what ``jax.vmap`` over ``omega`` gives (it puts the batch axis first). Measured on
+2 CPU cores, 64×64 crop, 16 moments, 100 sweeps, 32 factors, float64: 1.4 s CPU with
+``jax.vmap``, 0.1 s factor-last (``experiments/relaxation_sweep.py``). The per-moment form of
+R (4 bilinear weights per moment, 64 gathers a pixel instead of the merged ≈ 29) measured
+1.7× slower in the same layout, and its ``jax.linear_transpose`` (a scatter-add) slower still.
 """
 
 import equinox as eqx
@@ -44,12 +53,32 @@ __all__ = [
 ]
 
 
+def _ell_apply(
+    idx: Int[Array, "M P"], wgt: Float[Array, "M P"], x: Float[Array, "N C"]
+) -> Float[Array, "M C"]:
+    """Σ_p wgt[:, p] · x[idx[:, p]] for a padded sparse matrix and C columns, x row-major.
+
+    One gather per slot p, each of whole rows of x (C contiguous values), accumulated slot by
+    slot: XLA fuses the slots into one loop over the output rows. The same sum as one gather
+    of (M, P, C) followed by a reduction, without materialising M·P·C values (30 MB for the
+    64×64 deblur at C = 32, 6× slower measured).
+    """
+    acc = wgt[:, :1] * x[idx[:, 0]]
+    for p in range(1, idx.shape[1]):
+        acc = acc + wgt[:, p : p + 1] * x[idx[:, p]]
+    return acc
+
+
 class BlurOperator(eqx.Module):
     """A sparse linear map x (in_shape) → B (out_shape), with its transpose, as padded rows.
 
     ``B.ravel()[s] = Σ_p wgt[s, p] · x.ravel()[idx[s, p]]``; ``idx_t``/``wgt_t`` hold Rᵀ the
     same way; ``col_sq`` is Σ_s r_si² (eq. 11's weights), shaped like x. Padding entries have
     index 0 and weight 0. Leading batch axes (from :func:`stack_operators`) are for ``vmap``.
+
+    Both ``op(x)`` and ``op.transpose(r)`` also take trailing axes, which ride along (R acts on
+    each trailing column): x of shape (*in_shape, *cols) → (*out_shape, *cols). With a
+    trailing axis of F factors each entry costs one gather of F contiguous values.
     """
 
     idx: Int[Array, "*batch M P"]
@@ -60,11 +89,23 @@ class BlurOperator(eqx.Module):
     in_shape: tuple[int, ...] = eqx.field(static=True)
     out_shape: tuple[int, ...] = eqx.field(static=True)
 
-    def __call__(self, x: Float[Array, "*in"]) -> Float[Array, "*out"]:
-        return jnp.sum(x.reshape(-1)[self.idx] * self.wgt, axis=-1).reshape(self.out_shape)
+    def __call__(self, x: Float[Array, "*in_cols"]) -> Float[Array, "*out_cols"]:
+        return self._apply(self.idx, self.wgt, x, self.in_shape, self.out_shape)
 
-    def transpose(self, r: Float[Array, "*out"]) -> Float[Array, "*in"]:
-        return jnp.sum(r.reshape(-1)[self.idx_t] * self.wgt_t, axis=-1).reshape(self.in_shape)
+    def transpose(self, r: Float[Array, "*out_cols"]) -> Float[Array, "*in_cols"]:
+        return self._apply(self.idx_t, self.wgt_t, r, self.out_shape, self.in_shape)
+
+    @staticmethod
+    def _apply(idx, wgt, x, from_shape, to_shape):
+        cols = x.shape[len(from_shape) :]
+        if not cols:
+            # One vector (also each one under jax.vmap, which batches it in front): one gather
+            # and a reduction. The slot-by-slot form, vmapped, lets XLA fuse the producer
+            # of x into every slot's gather (measured 10× slower).
+            return jnp.sum(x.reshape(-1)[idx] * wgt, axis=-1).reshape(to_shape)
+        n = int(np.prod(from_shape))
+        out = _ell_apply(idx, wgt, x.reshape(n, -1))
+        return out.reshape(to_shape + cols)
 
     def as_matrix(self) -> Float[Array, "M N"]:
         """Dense R (for tests and small problems)."""
@@ -234,7 +275,7 @@ def sirt_deblur(
     op: BlurOperator,
     blurred: Float[ArrayLike, "*out"],
     *,
-    omega: float | Float[ArrayLike, ""],
+    omega: float | Float[ArrayLike, ""] | Float[ArrayLike, " F"],
     max_steps: int,
     x0: Float[ArrayLike, "*in"] | None = None,
     rtol: float = 0.0,
@@ -242,15 +283,36 @@ def sirt_deblur(
     record_residuals: bool = True,
     throw: bool = False,
 ) -> relax.RelaxSolution:
-    """Recover the sharp image x with B = R x by SIRT (eq. 11) with relaxation factor ω.
+    """Recover the sharp image x with B = R x by SIRT (eq. 11) with relaxation factor ω:
+    x_i ← x_i + ω / Σ_s r_si² · Σ_s r_si (B_s − R_s x), with the exact column sums ``op.col_sq``.
 
     Returns :func:`jaxblur.relax.sirt`'s solution: ``.value`` the sharp image (``op.in_shape``),
-    ``.stats["residual_norms"]`` the history of ||B − R x_k||. ``jax.vmap`` over ``omega``
-    (and over crops with :func:`stack_operators`) runs many at once. Texels no pixel sees keep
-    their initial value (0 by default).
+    ``.stats["residual_norms"]`` the history of ||B − R x_k||. Texels no pixel sees keep their
+    initial value (0 by default).
+
+    ``omega`` a 1-D array of F factors runs all F solves together, factor axis last
+    (:func:`jaxblur.relax.sirt_factors`): the outputs gain a leading axis of F, equal to
+    ``jax.vmap`` over scalar factors but ≈ 10× faster on CPU (see the module docstring).
+    A scalar ``omega`` can be vmapped over (and over crops with :func:`stack_operators`).
     """
+    dtype = jnp.result_type(op.wgt.dtype, float)
     if x0 is None:
-        x0 = jnp.zeros(op.in_shape, jnp.result_type(op.wgt.dtype, float))
+        x0 = jnp.zeros(op.in_shape, dtype)
+    if jnp.ndim(omega) == 1:
+        return relax.sirt_factors(
+            op,
+            blurred,
+            omegas=omega,
+            x_like=jax.ShapeDtypeStruct(op.in_shape, dtype),
+            x0=x0,
+            col_sq_norms=op.col_sq,
+            RT=op.transpose,
+            max_steps=max_steps,
+            rtol=rtol,
+            atol=atol,
+            record_residuals=record_residuals,
+            throw=throw,
+        )
     return relax.sirt(
         op,
         blurred,

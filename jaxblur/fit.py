@@ -77,6 +77,8 @@ class FitConfig(eqx.Module):
     substeps: sub-samples per moment for the exposure integration; None picks it from
         the initial path's blur (≤ 0.5 px between samples, see `render.substeps_for`).
     solver: "optimistix" (default) or "jaxopt".
+    jacobian: "block" (default): the renderer's block-structured custom_jvp and windowed
+        evaluation; "generic": plain AD of the whole image (for benchmarks).
     rtol, atol: LM's Cauchy termination on the scaled parameters.
     max_steps: LM's step limit; a fit that reaches it is reported as not converged.
     """
@@ -89,6 +91,7 @@ class FitConfig(eqx.Module):
     smoothness_mm: float = eqx.field(static=True, default=0.05)
     substeps: int | None = eqx.field(static=True, default=None)
     solver: Literal["optimistix", "jaxopt"] = eqx.field(static=True, default="optimistix")
+    jacobian: Literal["block", "generic"] = eqx.field(static=True, default="block")
     rtol: float = eqx.field(static=True, default=1e-5)
     atol: float = eqx.field(static=True, default=1e-5)
     max_steps: int = eqx.field(static=True, default=100)
@@ -108,6 +111,10 @@ class FitConfig(eqx.Module):
             raise ValueError(f"`FitConfig(degree={self.degree!r})` must be 'auto' or an int ≥ 0")
         if self.degree == "auto" and (not self.degrees or min(self.degrees) < 0):
             raise ValueError(f"`FitConfig(degrees={self.degrees!r})` must be non-empty, ≥ 0")
+        if self.jacobian not in ("block", "generic"):
+            raise ValueError(
+                f"`FitConfig(jacobian={self.jacobian!r})` must be 'block' or 'generic'"
+            )
         if self.max_steps < 1:
             raise ValueError(f"`FitConfig(max_steps={self.max_steps})` must be ≥ 1")
 
@@ -186,8 +193,13 @@ def prepare_problem(
     *,
     levels: tuple[float, float] | None = (0.0, 255.0),
     substeps: int | None = None,
+    window: int | None = None,
 ) -> tuple[FitProblem, int]:
     """Build a `FitProblem` from full images, crop windows (u0, v0, w, h) and an initial path.
+
+    `window` (px) is the evaluation window of each sub-sample (`render.Crop.window`);
+    None sizes it from the initial path with `render.window_for`. Problems that are to be
+    batched, or to share one compilation, need the same window: pass a common one.
 
     Returns (problem, substeps). Pixels clipped at either end of the sensor's range
     (≤ levels[0] or ≥ levels[1]) get zero weight: a clipped value is not Gaussian about
@@ -217,7 +229,7 @@ def prepare_problem(
         # Evaluate each sub-sample only in a window around the dot's projected centre
         # (exact while the window holds the dot; sized from the initial path with a margin
         # for the fit's moves): a 64×64 crop holds a ~25 px dot, so this is ~3× less work.
-        win = window_for(cam, target, D0, margin_px=6.0)
+        win = window if window is not None else window_for(cam, target, D0, margin_px=6.0)
         crop = make_crop(cam, u0, v0, w, h, window=win if win < min(w, h) else None)
         b0, s0 = estimate_noise(sub)
         wt = np.full(sub.shape, 1.0 / s0)
@@ -297,13 +309,13 @@ def _pack(cD, cr, ph, problem: FitProblem):
     )
 
 
-def _residuals(z, problem: FitProblem):
+def _residuals(z, problem: FitProblem, jacobian: str = "block"):
     cD, cr, ph = _unpack(z, problem)
     r, D = problem.path.poses(cD, cr)
     r_sub, D_sub = problem.W @ r, problem.W @ D
     out = []
     for c in range(2):
-        cov = mean_coverage(problem.crops[c], problem.target, r_sub, D_sub)
+        cov = mean_coverage(problem.crops[c], problem.target, r_sub, D_sub, jacobian=jacobian)
         model = ph[c, 0] + ph[c, 1] * cov
         out.append(((problem.observed[c] - model) * problem.weight[c]).ravel())
     # Smoothness prior (path="free"; weight 0 otherwise): second differences of D.
@@ -325,7 +337,7 @@ def _solve_z(problem: FitProblem, config: FitConfig):
             rtol=config.rtol, atol=config.atol, linear_solver=lx.Normal(lx.Cholesky())
         )
         sol = optx.least_squares(
-            lambda z, p: _residuals(z, p),
+            lambda z, p: _residuals(z, p, config.jacobian),
             solver,
             z0,
             args=problem,
@@ -343,7 +355,7 @@ def _solve_z(problem: FitProblem, config: FitConfig):
     # Materialised Jacobian (jacfwd through the renderer's block custom_jvp) and QR, as
     # optimistix does; jaxopt's default (matrix-free CG) is ~30× slower here.
     lm = jaxopt.LevenbergMarquardt(
-        residual_fun=lambda z, p: _residuals(z, p),
+        residual_fun=lambda z, p: _residuals(z, p, config.jacobian),
         maxiter=config.max_steps,
         stop_criterion="madsen-nielsen",
         xtol=config.rtol,

@@ -19,11 +19,27 @@ import numpy as np
 
 from . import __version__
 from .detect import Target, find_targets, initial_path
-from .fit import FitConfig, FitResult, fit_batch, prepare_problem, solve, stack_problems
+from .fit import (
+    FitConfig,
+    FitProblem,
+    FitResult,
+    fit_batch,
+    prepare_problem,
+    solve,
+    stack_problems,
+)
 from .io import Capture, load_capture, write_result
-from .render import DotTarget, moment_times, substeps_for
+from .render import DotTarget, moment_times, substeps_for, window_for
 
-__all__ = ["FittedTarget", "fit_capture", "result_dict", "add_fit_arguments", "add_demo_arguments"]
+__all__ = [
+    "FittedTarget",
+    "PreparedCapture",
+    "prepare_capture",
+    "fit_capture",
+    "result_dict",
+    "add_fit_arguments",
+    "add_demo_arguments",
+]
 
 
 @dataclass
@@ -82,19 +98,28 @@ def _round_up(x: float, m: int = 16) -> int:
     return int(m * np.ceil(x / m))
 
 
-def fit_capture(
-    capture: Capture,
-    config: FitConfig | None = None,
-    *,
-    moments: int | None = None,
-    batch: bool = False,
-    progress: bool = True,
-) -> tuple[list[FittedTarget], list[dict]]:
-    """Detect, match and fit every dot of a capture.
+@dataclass
+class PreparedCapture:
+    """A capture's dots ready to fit: detections, crop windows and `FitProblem`s.
 
-    Returns (fitted targets, skipped targets with reasons). Dots whose streak touches the
-    image border are skipped with a warning (a cut streak would bias the fit); saturated
-    pixels are masked from the residual.
+    All problems share one crop size, one substep count and one evaluation window, so they
+    share one compiled fit and can be stacked for `fit_batch`.
+    """
+
+    targets: list[Target]
+    windows: list[tuple[tuple[int, int, int, int], tuple[int, int, int, int]]]
+    problems: list[FitProblem]
+    skipped: list[dict]
+    substeps: int
+
+
+def prepare_capture(
+    capture: Capture, config: FitConfig | None = None, *, moments: int | None = None
+) -> PreparedCapture:
+    """Detect and match every dot, triangulate initial paths, and build their problems.
+
+    Dots whose streak touches the image border are skipped with a warning (a cut streak
+    would bias the fit) and listed in `skipped`; saturated pixels get zero weight.
     """
     config = FitConfig() if config is None else config
     n = int(moments or capture.moments)
@@ -126,9 +151,10 @@ def fit_capture(
             continue
         usable.append(tg)
     if not usable:
-        return [], skipped
+        return PreparedCapture([], [], [], skipped, 0)
     shape = capture.left.shape
-    # One crop size and one substep count for all dots: one compilation per capture.
+    # One crop size, one substep count and one evaluation window (static sizes: they key
+    # the compilation) for all dots: one compilation per capture.
     w = _round_up(max(max(t.crop_left.width, t.crop_right.width) for t in usable))
     h = _round_up(max(max(t.crop_left.height, t.crop_right.height) for t in usable))
     target = DotTarget(capture.radius_mm, capture.polarity)
@@ -139,6 +165,11 @@ def fit_capture(
             uv = np.asarray(cam.project(D0))
             step = max(step, float(np.max(np.linalg.norm(np.diff(uv, axis=0), axis=-1), initial=0)))
     S = config.substeps or substeps_for(step)
+    window = max(
+        window_for(cam, target, D0, margin_px=6.0)
+        for _r0, D0 in inits
+        for cam in capture.rig.cameras
+    )
     sat = float(2**capture.bit_depth - 1)
     problems, windows = [], []
     for tg, (r0, D0) in zip(usable, inits, strict=True):
@@ -153,9 +184,32 @@ def fit_capture(
             config,
             levels=(0.0, sat),
             substeps=S,
+            window=window,
         )
         problems.append(prob)
         windows.append(win)
+    return PreparedCapture(usable, windows, problems, skipped, S)
+
+
+def fit_capture(
+    capture: Capture,
+    config: FitConfig | None = None,
+    *,
+    moments: int | None = None,
+    batch: bool = False,
+    progress: bool = True,
+) -> tuple[list[FittedTarget], list[dict]]:
+    """Detect, match and fit every dot of a capture (`prepare_capture`, then the fits).
+
+    Returns (fitted targets, skipped targets with reasons). `batch=True` fits all dots at
+    once with `fit.fit_batch` (vmapped, sharded over devices); otherwise one by one with a
+    progress bar. A fit that did not converge warns and keeps `converged=False`.
+    """
+    config = FitConfig() if config is None else config
+    prep = prepare_capture(capture, config, moments=moments)
+    usable, windows, problems, skipped = prep.targets, prep.windows, prep.problems, prep.skipped
+    if not problems:
+        return [], skipped
     fitted = []
     if batch:
         t0 = time.perf_counter()
@@ -303,7 +357,14 @@ def _run_demo(args) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         folder = args.keep or Path(tmp) / "capture"
         print(f"synthesising the canonical capture ({args.targets} dots, {args.blur} px blur) ...")
-        truth = synthesize(folder, seed=args.seed, blur_px=args.blur, n_targets=args.targets)
+        # The truth at the moments the fit reports (path_error compares moment by moment).
+        truth = synthesize(
+            folder,
+            seed=args.seed,
+            blur_px=args.blur,
+            n_targets=args.targets,
+            moments=args.moments or 16,
+        )
         capture = load_capture(folder)
         fitted, skipped = fit_capture(
             capture,

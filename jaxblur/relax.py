@@ -52,6 +52,7 @@ __all__ = [
     "sor",
     "ssor",
     "sirt",
+    "sirt_factors",
     "kaczmarz",
     "column_sq_norms",
     "AbstractRelaxation",
@@ -223,6 +224,68 @@ def _iterate(step, norms, carry0, *, max_steps, rtol, atol, scale, key, record):
 
     carry, k, _, hist = eqxi.while_loop(
         cond, body, (carry0, jnp.asarray(0), n0, hist0), max_steps=max_steps, kind="checkpointed"
+    )
+    return carry, k, hist
+
+
+def _iterate_columns(step, norms, carry0, *, max_steps, rtol, atol, scale, key, record):
+    """:func:`_iterate` for F independent solves stored along the last axis of every carry
+    leaf, with ``norms`` returning (F,) arrays: the same result as ``jax.vmap`` of
+    :func:`_iterate` over that axis. Histories come back as (F, max_steps), steps as (F,).
+
+    With a tolerance, as under ``vmap``, the loop runs until every column has met it or
+    ``max_steps``; a column that has met it is frozen (its carry, step count and history
+    stop changing), so each column sees exactly the iterates of its own solve.
+    """
+    n0 = norms(carry0)
+    f = n0[key].shape[0]
+    if not _has_tolerance(rtol, atol):
+
+        def body(carry, _):
+            carry = step(carry)
+            return carry, (norms(carry) if record else None)
+
+        carry, hist = jax.lax.scan(body, carry0, None, length=max_steps)
+        hist = None if hist is None else {k: v.T for k, v in hist.items()}
+        return carry, jnp.full((f,), max_steps), hist
+
+    tol = atol + rtol * scale
+    hist0 = None
+    if record:
+        hist0 = {k: jnp.full((f, max_steps), jnp.nan, v.dtype) for k, v in n0.items()}
+    cols = jnp.arange(f)
+
+    def active(k, n):
+        # NaN > tol is False: a non-finite residual also ends that column.
+        return (k < max_steps) & (n[key] > tol)
+
+    def cond(state):
+        _, k, n, _ = state
+        return jnp.any(active(k, n))
+
+    def body(state):
+        carry, k, n, hist = state
+        on = active(k, n)
+        new = step(carry)
+        carry = jtu.tree_map(lambda a, b: jnp.where(on, a, b), new, carry)
+        n_new = norms(new)
+        if record:
+            at = jnp.minimum(k, max_steps - 1)
+            hist = {
+                name: h.at[cols, at].set(jnp.where(on, n_new[name], h[cols, at]))
+                for name, h in hist.items()
+            }
+        n = {name: jnp.where(on, n_new[name], v) for name, v in n.items()}
+        return carry, k + on, n, hist
+
+    import equinox.internal as eqxi  # the public eqx API has no reverse-differentiable while
+
+    carry, k, _, hist = eqxi.while_loop(
+        cond,
+        body,
+        (carry0, jnp.zeros((f,), jnp.asarray(0).dtype), n0, hist0),
+        max_steps=max_steps,
+        kind="checkpointed",
     )
     return carry, k, hist
 
@@ -629,6 +692,144 @@ def _sirt_core(R, RT, y, x0, d, omega, *, max_steps, rtol, atol, record, throw):
         rtol=rtol,
         atol=atol,
         throw=throw,
+    )
+
+
+def sirt_factors(
+    R: Callable[[Float[Array, "*shape F"]], Float[Array, "*out F"]],
+    y: Float[ArrayLike, "*out"],
+    *,
+    omegas: Float[ArrayLike, " F"],
+    x_like: jax.ShapeDtypeStruct | Array,
+    x0: Float[ArrayLike, "*shape"] | None = None,
+    col_sq_norms: Float[ArrayLike, "*shape"] | None = None,
+    RT: Callable[[Float[Array, "*out F"]], Float[Array, "*shape F"]] | None = None,
+    max_steps: int,
+    rtol: float = 0.0,
+    atol: float = 0.0,
+    record_residuals: bool = False,
+    throw: bool = False,
+) -> RelaxSolution:
+    """SIRT (eq. 11) for F relaxation factors at once, with the factor axis last.
+
+    The same solves, and the same outputs, as ``jax.vmap(lambda w: sirt(R, y, omega=w, ...))
+    (omegas)``: ``value`` of shape (F, *shape), ``result`` and the stats with a leading axis
+    of F (``residual_norms`` (F, max_steps)). The difference is the layout: the F iterates are
+    one (*shape, F) array and ``R`` (and ``RT``) are applied to all of them at once, so ``R``
+    must map x of shape (*shape, F) to (*out, F) column by column (a linear operator applied
+    to each trailing column, as a matrix acts on the columns of a matrix). Why: ``jax.vmap``
+    puts the batch axis first, so a sparse operator stored as index lists (e.g. the blur of
+    ``jaxblur.deblur``) becomes F separate scalar gathers per entry; with the factors last,
+    each entry is one gather of a contiguous row of F values, which the CPU vectorises (the
+    64×64 deblur of ``experiments/relaxation_sweep.py``: ≈ 10× faster than ``jax.vmap``).
+
+    ``x_like`` gives the shape of one factor's x (``*shape``); ``x0`` (the same start for every
+    factor), ``col_sq_norms``, tolerances and status are as in :func:`sirt`; without
+    ``col_sq_norms`` they are probed (n applications of ``R`` to one column), without ``RT``
+    it is ``jax.linear_transpose`` of ``R``. Tolerances are per factor: as under ``vmap``, a
+    factor that has met its tolerance stops changing while the others go on.
+    """
+    name = "sirt_factors"
+    omegas = jnp.asarray(omegas)
+    if omegas.ndim != 1:
+        raise ValueError(f"`{name}(omegas)` must be a 1-D array of factors; got {omegas.shape}.")
+    if not _is_traced(omegas):
+        for w in np.asarray(omegas).tolist():
+            _check_omega(name, w)
+    _check_steps(name, max_steps, rtol, atol)
+    if not callable(R) or (RT is not None and not callable(RT)):
+        raise ValueError(f"`{name}(R, RT)` must be functions of (*shape, F) arrays.")
+    shape = tuple(jnp.shape(x_like))
+    dtype = _dtype(y, x0, col_sq_norms, omegas, jnp.zeros((), x_like.dtype))
+    f = omegas.shape[0]
+    cols_struct = jax.ShapeDtypeStruct(shape + (f,), dtype)
+    out_shape = jax.eval_shape(R, cols_struct).shape[:-1]
+    y = _vector(name, "y", y, out_shape, dtype, "the output of `R`")
+    if x0 is None:
+        x0 = jnp.zeros(shape, dtype)
+    x0 = _vector(name, "x0", x0, shape, dtype, "`x_like`")
+    if col_sq_norms is None:
+        col_sq_norms = column_sq_norms(lambda e: R(e[..., None])[..., 0], x0)
+    col_sq_norms = _vector(name, "col_sq_norms", col_sq_norms, shape, dtype, "`x_like`")
+    return _sirt_factors_core(
+        R,
+        RT,
+        y,
+        x0,
+        col_sq_norms,
+        omegas.astype(dtype),
+        max_steps=max_steps,
+        rtol=rtol,
+        atol=atol,
+        record=record_residuals,
+        throw=throw,
+    )
+
+
+@eqx.filter_jit
+def _sirt_factors_core(R, RT, y, x0, d, omegas, *, max_steps, rtol, atol, record, throw):
+    f = omegas.shape[0]
+    x0 = jnp.broadcast_to(x0[..., None], x0.shape + (f,))
+    if RT is None:
+        transpose = jax.linear_transpose(R, jax.ShapeDtypeStruct(x0.shape, x0.dtype))
+
+        def RT(r):
+            return transpose(r)[0]
+
+    safe = d > 0
+    dinv = jnp.where(safe, 1 / jnp.where(safe, d, 1), 0)[..., None]
+    yc = y[..., None]
+
+    def column_norms(a):  # jnp.linalg.norm of each factor's array
+        return jnp.sqrt(jnp.sum(a * a, axis=tuple(range(a.ndim - 1))))
+
+    def init(x):
+        r = yc - R(x)
+        return x, r, RT(r)
+
+    def step(carry):
+        x, _, g = carry
+        return init(x + omegas * dinv * g)
+
+    def norms(carry):
+        _, r, g = carry
+        return {"normal_residual_norm": column_norms(g), "residual_norm": column_norms(r)}
+
+    carry0 = init(x0)
+    scale = jnp.broadcast_to(column_norms(RT(yc)), (f,))
+    key = "normal_residual_norm"
+    carry, num_steps, hist = _iterate_columns(
+        step,
+        norms,
+        carry0,
+        max_steps=max_steps,
+        rtol=rtol,
+        atol=atol,
+        scale=scale,
+        key=key,
+        record=record,
+    )
+    finite = _finite(y, x0, d, omegas)
+
+    def finish(x, n_final, n_start, hist, num_steps, omega, scale):
+        return _finish(
+            x,
+            n_final,
+            n_start,
+            hist,
+            num_steps,
+            key=key,
+            omega=omega,
+            inputs_finite=finite,
+            scale=scale,
+            rtol=rtol,
+            atol=atol,
+            throw=throw,
+        )
+
+    # The bookkeeping (status, stats) is per factor: vmap it, factor axis last → first.
+    return jax.vmap(finish, in_axes=(-1, 0, 0, 0, 0, 0, 0))(
+        carry[0], norms(carry), norms(carry0), hist, num_steps, omegas, scale
     )
 
 

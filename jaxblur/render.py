@@ -825,6 +825,7 @@ def mean_coverage(
     D_sub: Float[ArrayLike, "M 3"],
     *,
     edge: str = "box",
+    jacobian: str = "block",
 ) -> Float[Array, "H W"]:
     """Mean coverage over the sub-sample poses: eq. 19 before photometry.
 
@@ -832,10 +833,19 @@ def mean_coverage(
     per-sample blocks of `sample_jacobian` (a `jax.custom_jvp`); it equals plain
     forward/reverse-mode AD to rounding. With `crop.window` set, each sample is evaluated
     only in its window (equal to the full evaluation when the window holds the dot).
+    jacobian="generic" skips both: a plain average of `sharp_coverage` over the whole crop,
+    differentiated by ordinary AD (the baseline the block structure is measured against).
     """
     _check_edge(edge)
+    if jacobian not in ("block", "generic"):
+        raise ValueError(f"`jacobian={jacobian!r}` must be 'block' or 'generic'")
     r_sub = jnp.asarray(r_sub)
     D_sub = jnp.asarray(D_sub)
+    if jacobian == "generic":
+        return jnp.mean(
+            jax.vmap(lambda r, D: sharp_coverage(crop, target, r, D, edge=edge))(r_sub, D_sub),
+            axis=0,
+        )
     if edge == "box":
         return _mean_coverage_fast(crop, target, r_sub, D_sub)
     return _mean_coverage_primal(crop, target, r_sub, D_sub, edge)
