@@ -8,6 +8,12 @@ is Jacobi on AᵀA; its radius max|1 − ωμ| over the spectrum μ of D⁻¹A�
 Each method's 64 relaxation factors run as one vmapped call; the script also times that call
 against a Python loop over the factors (same compiled kernel) and prints the ratios.
 
+The deblur problem (issue 5): SIRT on the SMP blur operator of a canonical-scenario crop
+(64×64, 16 moments; 32×32 with ``--quick``), 32 factors at once with the factor axis last
+(``deblur.sirt_deblur(..., omega=<1-D array>)``), timed (min of repeats, wall and CPU) against
+``jax.vmap`` and a Python loop over the factors; its convergence factor against ω is plotted
+with the bound 2/λ_max(D⁻¹RᵀR) marked (``deblur_sirt.png``).
+
 Measured factors use A x = 0 from a random x0: the error is x itself and decays geometrically
 down to underflow instead of stalling at round-off, so the late window [K/2, K] sees the
 asymptotic rate.
@@ -91,7 +97,19 @@ def deblur_problem(side: int, moments: int = 16):
     return deblur.smp_operator(crop, r, D, grid)
 
 
-def _deblur_section(side, iters, n_factors, out_dir, plt):
+def _time(fn, *args, repeats: int) -> tuple[float, float]:
+    """Min wall and min CPU (process) seconds of ``fn(*args)`` over ``repeats`` calls, after
+    one call that compiles. The CPU time counts every thread of this process."""
+    jax.block_until_ready(fn(*args))
+    wall, cpu = np.inf, np.inf
+    for _ in range(repeats):
+        c0, t0 = time.process_time(), time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        wall, cpu = min(wall, time.perf_counter() - t0), min(cpu, time.process_time() - c0)
+    return wall, cpu
+
+
+def _deblur_section(side, iters, n_factors, out_dir, plt, repeats):
     op = deblur_problem(side)
     # λ_max(D⁻¹RᵀR) by power iteration: SIRT (eq. 11) converges only for ω < 2/λ_max, which
     # for a blur of L texels is about 2/L, far inside (0, 2). The factors span 0–1.2× that.
@@ -109,30 +127,40 @@ def _deblur_section(side, iters, n_factors, out_dir, plt):
     def one(w):
         return deblur.sirt_deblur(op, blurred, omega=w, max_steps=iters)
 
-    batched = jax.jit(jax.vmap(one))
+    # All factors in one solve, factor axis last (a 1-D omega); the same solves as jax.vmap.
+    batched = jax.jit(lambda ws: deblur.sirt_deblur(op, blurred, omega=ws, max_steps=iters))
     out = batched(ws)
     hist = np.asarray(out.stats["residual_norms"]) / float(jnp.linalg.norm(blurred))
     err = np.asarray(jnp.linalg.norm((out.value - truth).reshape(len(ws), -1), axis=1))
     err = err / float(jnp.linalg.norm(truth))
 
-    t_cpu0, t0 = time.process_time(), time.perf_counter()
-    jax.block_until_ready(batched(ws))
-    t_vmap, cpu_vmap = time.perf_counter() - t0, time.process_time() - t_cpu0
+    t_fact, cpu_fact = _time(batched, ws, repeats=repeats)
+    t_vmap, cpu_vmap = _time(jax.jit(jax.vmap(one)), ws, repeats=1)
     single = jax.jit(one)
-    jax.block_until_ready(single(ws[0]))
-    t0 = time.perf_counter()
-    jax.block_until_ready([single(w) for w in ws])
-    t_loop = time.perf_counter() - t0
+    t_loop, cpu_loop = _time(lambda ws: [single(w) for w in ws], list(ws), repeats=1)
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    # Convergence factor per sweep of the data residual, over the second half of the sweeps.
+    # Above the bound the top eigenmode of D⁻¹RᵀR grows as |1 − ω λ_max| per sweep and soon
+    # dominates, so there the measured factor should follow that line.
     w_np = np.asarray(ws)
-    ax.semilogy(w_np, hist[:, -1], "o-", ms=3, label=f"data residual after {iters} sweeps")
-    ax.semilogy(w_np, err, "s-", ms=3, label="image error vs truth")
-    ax.axvline(bound, color="k", ls="--", lw=1)
-    ax.annotate(f"2/λ_max = {bound:.3f} ", (bound, 3e-4), ha="right")
-    ax.set(xlabel="relaxation factor ω", ylabel="relative norm", ylim=(1e-4, 1e2))
-    ax.set_title(f"SIRT deblur (eq. 11), {side}×{side} crop, SMP operator")
-    ax.legend(fontsize=8)
+    rho = _factor(hist, iters // 2, iters)
+    rho_top = np.abs(1 - w_np * lam)
+    above = w_np > 1.05 * bound
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4.5))
+    ax0.plot(w_np, rho, "o", ms=3, label=f"measured (sweeps {iters // 2}–{iters})")
+    ax0.plot(w_np, rho_top, "-", lw=1, label="|1 − ω λ_max|: top mode, a lower bound")
+    ax0.axhline(1.0, color="0.6", lw=0.8)
+    ax0.axvline(bound, color="k", ls="--", lw=1)
+    ax0.annotate(f"2/λ_max = {bound:.3f} ", (bound, 0.3), ha="right")
+    ax0.set(xlabel="relaxation factor ω", ylabel="convergence factor per sweep", ylim=(0, 1.6))
+    ax0.set_title("SIRT (eq. 11) on the deblur problem")
+    ax0.legend(fontsize=8, loc="lower left")
+    ax1.semilogy(w_np, hist[:, -1], "o-", ms=3, label=f"data residual after {iters} sweeps")
+    ax1.semilogy(w_np, err, "s-", ms=3, label="image error vs truth")
+    ax1.axvline(bound, color="k", ls="--", lw=1)
+    ax1.set(xlabel="relaxation factor ω", ylabel="relative norm", ylim=(1e-4, 1e2))
+    ax1.set_title(f"{side}×{side} crop, SMP operator, {len(ws)} factors")
+    ax1.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out_dir / "deblur_sirt.png", dpi=120)
     plt.close(fig)
@@ -142,15 +170,27 @@ def _deblur_section(side, iters, n_factors, out_dir, plt):
         "crop": side,
         "sweeps": iters,
         "factors": len(ws),
+        "lambda_max": lam,
         "omega_bound_2_over_lambda_max": bound,
         "best_omega_on_grid": float(w_np[best]),
         "best_rel_residual": float(hist[best, -1]),
         "best_rel_image_error": float(err[best]),
         "diverged_factors": int(np.sum(~(out.result == relax.RESULTS.successful))),
+        "convergence_factor": rho.tolist(),
+        "max_factor_below_bound": float(np.max(rho[w_np < 0.95 * bound])),
+        "min_factor_above_bound": float(np.min(rho[above])) if above.any() else None,
+        "max_rel_err_vs_top_mode_above_bound": (
+            float(np.max(np.abs(rho[above] / rho_top[above] - 1))) if above.any() else None
+        ),
+        "repeats": repeats,
+        "batched_wall_s": t_fact,
+        "batched_cpu_s": cpu_fact,
         "vmap_wall_s": t_vmap,
         "vmap_cpu_s": cpu_vmap,
         "loop_wall_s": t_loop,
-        "loop_over_vmap": t_loop / t_vmap,
+        "loop_cpu_s": cpu_loop,
+        "loop_over_batched": t_loop / t_fact,
+        "loop_over_batched_cpu": cpu_loop / cpu_fact,
     }
 
 
@@ -263,12 +303,15 @@ def main(argv: list[str] | None = None) -> dict:
         )
 
     side, iters = (32, 50) if args.quick else (64, 100)
-    deblur_figures = _deblur_section(side, iters, 32, args.out, plt)
+    d = _deblur_section(side, iters, 32, args.out, plt, repeats=2 if args.quick else 5)
     print(
-        f"SIRT deblur {side}×{side}, {iters} sweeps, 32 factors: vmap "
-        f"{deblur_figures['vmap_wall_s']:.2f} s wall ({deblur_figures['vmap_cpu_s']:.2f} s CPU), "
-        f"loop {deblur_figures['loop_wall_s']:.2f} s; "
-        f"converges for ω < {deblur_figures['omega_bound_2_over_lambda_max']:.3f}"
+        f"SIRT deblur {side}×{side}, {iters} sweeps, 32 factors at once: "
+        f"{d['batched_wall_s']:.3f} s wall, {d['batched_cpu_s']:.3f} s CPU "
+        f"(min of {d['repeats']}); jax.vmap {d['vmap_wall_s']:.2f} s wall "
+        f"({d['vmap_cpu_s']:.2f} s CPU); Python loop over factors {d['loop_wall_s']:.2f} s wall "
+        f"({d['loop_cpu_s']:.2f} s CPU): loop/batched = {d['loop_over_batched']:.1f} wall, "
+        f"{d['loop_over_batched_cpu']:.1f} CPU; converges for ω < "
+        f"{d['omega_bound_2_over_lambda_max']:.4f} = 2/λ_max"
     )
 
     best = int(np.nanargmin(measured["SOR"][:-1]))
@@ -292,7 +335,7 @@ def main(argv: list[str] | None = None) -> dict:
             np.nanmax(np.abs(measured["SOR"][:-1] / sor_theory - 1))
         ),
         "timing": timing,
-        "deblur": deblur_figures,
+        "deblur": d,
         "plot": str(args.out / "convergence_factor.png"),
     }
     print(

@@ -5,6 +5,9 @@ Two faces of the same kernels:
 - functions ``jacobi``, ``gauss_seidel``, ``sor``, ``ssor``, ``sirt``, ``kaczmarz`` that take a
   matrix (or, for ``sirt``, a linear function) and a right-hand side and return a
   :class:`RelaxSolution` (``.value``, ``.result``, ``.stats``);
+- ``sirt_factors``: SIRT for many relaxation factors at once with the factor axis last, for
+  matrix-free operators that act on a trailing axis of columns faster than ``jax.vmap``
+  batches them (the sparse blur of ``jaxblur.deblur``);
 - lineax solvers ``Jacobi``, ``GaussSeidel``, ``SOR``, ``SSOR``, ``SIRT``, ``Kaczmarz``
   (subclasses of :class:`lineax.AbstractLinearSolver`), so a relaxation can stand in wherever
   lineax solvers are accepted, e.g. ``optimistix.LevenbergMarquardt(...,
@@ -796,7 +799,7 @@ def _sirt_factors_core(R, RT, y, x0, d, omegas, *, max_steps, rtol, atol, record
         return {"normal_residual_norm": column_norms(g), "residual_norm": column_norms(r)}
 
     carry0 = init(x0)
-    scale = jnp.broadcast_to(column_norms(RT(yc)), (f,))
+    scale = column_norms(RT(jnp.broadcast_to(yc, y.shape + (f,))))
     key = "normal_residual_norm"
     carry, num_steps, hist = _iterate_columns(
         step,
