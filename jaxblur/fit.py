@@ -54,6 +54,8 @@ __all__ = [
     "FitResult",
     "estimate_noise",
     "prepare_problem",
+    "residuals",
+    "initial_params",
     "solve",
     "fit_target",
     "fit_batch",
@@ -309,7 +311,11 @@ def _pack(cD, cr, ph, problem: FitProblem):
     )
 
 
-def _residuals(z, problem: FitProblem, jacobian: str = "block"):
+def residuals(
+    z: Float[Array, "P"], problem: FitProblem, jacobian: str = "block"
+) -> Float[Array, "R"]:
+    """The whitened residual vector at scaled parameters z (`initial_params` gives z0):
+    both crops' pixels, then the smoothness prior, then the pins of inactive coefficients."""
     cD, cr, ph = _unpack(z, problem)
     r, D = problem.path.poses(cD, cr)
     r_sub, D_sub = problem.W @ r, problem.W @ D
@@ -327,8 +333,13 @@ def _residuals(z, problem: FitProblem, jacobian: str = "block"):
 
 
 # ----------------------------------------------------------------------------- solve
+def initial_params(problem: FitProblem) -> Float[Array, "P"]:
+    """The scaled parameter vector at the problem's starting path and photometry."""
+    return _pack(problem.cD0, problem.cr0, problem.phot0, problem)
+
+
 def _solve_z(problem: FitProblem, config: FitConfig):
-    z0 = _pack(problem.cD0, problem.cr0, problem.phot0, problem)
+    z0 = initial_params(problem)
     if config.solver == "optimistix":
         # Normal equations with Cholesky: the damped JᵀJ + λI is well conditioned after
         # the parameter scaling, and is ~2× faster per step here than QR of the stacked
@@ -337,7 +348,7 @@ def _solve_z(problem: FitProblem, config: FitConfig):
             rtol=config.rtol, atol=config.atol, linear_solver=lx.Normal(lx.Cholesky())
         )
         sol = optx.least_squares(
-            lambda z, p: _residuals(z, p, config.jacobian),
+            lambda z, p: residuals(z, p, config.jacobian),
             solver,
             z0,
             args=problem,
@@ -355,7 +366,7 @@ def _solve_z(problem: FitProblem, config: FitConfig):
     # Materialised Jacobian (jacfwd through the renderer's block custom_jvp) and QR, as
     # optimistix does; jaxopt's default (matrix-free CG) is ~30× slower here.
     lm = jaxopt.LevenbergMarquardt(
-        residual_fun=lambda z, p: _residuals(z, p, config.jacobian),
+        residual_fun=lambda z, p: residuals(z, p, config.jacobian),
         maxiter=config.max_steps,
         stop_criterion="madsen-nielsen",
         xtol=config.rtol,
@@ -369,7 +380,7 @@ def _solve_z(problem: FitProblem, config: FitConfig):
 
 
 def _uncertainty(z, problem: FitProblem, key):
-    J = jax.jacfwd(_residuals)(z, problem)
+    J = jax.jacfwd(residuals)(z, problem)
     F = J.T @ J  # Fisher information of the whitened residuals
     # Pseudo-inverse through eigh: a parameter the data do not constrain (e.g. a tilt of
     # a dot seen face-on) shows as a huge variance instead of a NaN.
@@ -393,7 +404,7 @@ def _uncertainty(z, problem: FitProblem, key):
     L = V * jnp.sqrt(jnp.clip(ev, 0.0))
     e = jax.random.normal(key, (512, 3 * n), dtype=z.dtype) @ L.T
     crlb = jnp.mean(jnp.linalg.norm(e.reshape(512, n, 3), axis=-1))
-    res = _residuals(z, problem)
+    res = residuals(z, problem)
     npx = sum(problem.observed[c].size for c in range(2))
     # RMS of the image residuals in gray levels (undo the whitening).
     rms = jnp.sqrt(
@@ -411,7 +422,7 @@ def _uncertainty(z, problem: FitProblem, key):
 
 
 def _image_chi2(z, problem: FitProblem):
-    res = _residuals(z, problem)
+    res = residuals(z, problem)
     npx = problem.observed[0].size + problem.observed[1].size
     return jnp.sum(res[:npx] ** 2)
 

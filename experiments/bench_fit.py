@@ -1,0 +1,328 @@
+"""Fit speed on the canonical problem: jaxblur's LM against a generic Jacobian, jaxopt and scipy.
+
+One synthetic canonical capture (`jaxblur.synth.synthesize`: high-fidelity images with
+known truth), its dots detected and their problems prepared as `pipeline.fit_capture` does
+(`jaxblur.detect`, `jaxblur.fit.prepare_problem`: one crop size, one substep count), every
+method started from the same initial path. Timed after compilation, side by side:
+
+- `fit.solve` with the default `FitConfig` (what `jaxblur fit` runs): the headline; and the
+  same `solve` with `FitConfig(solver="jaxopt")`;
+- one fixed least-squares problem (poly path of degree 3), solved by
+  1. `fit.solve`, Jacobian through the renderer's block-structured custom_jvp and windowed
+     evaluation (`render.mean_coverage`): "block";
+  2. `fit.solve` with `FitConfig(jacobian="generic")`: a plain average of
+     `render.sharp_coverage` over the whole crop, so AD goes through every op: "generic";
+  3. `scipy.optimize.least_squares` (trf, x_scale="jac", 2-point finite differences) on a
+     NumPy port of the same model: ray–plane intersection and box (trapezoid) coverage per
+     sub-sample over the same precomputed pixel rays (undistortion is outside the loop for
+     every method). The port is checked against the JAX model at the start ("port_gap").
+  Each method's mean path error against the truth is reported: speeds at equal accuracy.
+
+    python experiments/bench_fit.py            # 3 dots, 15 px of blur, 16 moments
+    python experiments/bench_fit.py --quick    # 1 dot fitted, 6 px, 8 moments, scipy capped
+
+The last printed line is one JSON object: fit_s_per_target, compile_s, median_steps (of
+the default fit), vs_scipy and vs_generic (time ratios against "block"; with scipy capped,
+as in --quick, vs_scipy is a lower bound), vs_jaxopt (jaxopt / default time), per-method
+rows. Goals: ≤ 0.5 s a dot after compilation, compile ≤ 30 s, ≤ 25 steps, ≥ 20× scipy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.optimize
+
+import jaxblur  # noqa: F401  (float64)
+from jaxblur.fit import FitConfig, FitProblem, initial_params, residuals, solve
+from jaxblur.io import load_capture
+from jaxblur.metrics import path_error
+from jaxblur.pipeline import prepare_capture
+from jaxblur.rotation import euler_to_matrix
+from jaxblur.synth import synthesize
+
+FIXED = FitConfig(degree=3)  # one path model, one LM solve: the same problem for all methods
+_SCALE_R = 0.1  # rad per scaled unit, as in jaxblur.fit
+
+
+# ----------------------------------------------------------------------------- problems
+def canonical_problems(folder: Path, seed: int, blur: float, moments: int, n_targets: int):
+    """Synthesise a capture; return its truth paths and (default, fixed-model) problems,
+    built by `pipeline.prepare_capture` exactly as `jaxblur fit` builds them."""
+    truth = synthesize(folder, seed=seed, blur_px=blur, moments=moments, n_targets=n_targets)
+    cap = load_capture(folder)
+    out = {}
+    for name, cfg in (("default", FitConfig()), ("fixed", FIXED)):
+        prep = prepare_capture(cap, cfg, moments=moments)
+        out[name] = prep.problems
+    c0 = prep.problems[0].crops[0]
+    size = (c0.shape[1], c0.shape[0])
+    # The true path of each detected dot: the synthetic dot nearest to its left centroid.
+    true_paths = []
+    for t in prep.targets:
+        d = [np.linalg.norm(np.asarray(s["left_px"]) - t.left.centroid) for s in truth["targets"]]
+        k = int(np.argmin(d))
+        true_paths.append(np.array([m["D_mm"] for m in truth["targets"][k]["moments"]]))
+    return true_paths, out, prep.substeps, size
+
+
+# ----------------------------------------------------------------------------- NumPy port
+class NumpyModel:
+    """The fixed-model residuals in NumPy: the peer a scipy user would write.
+
+    Same rays (the crops' precomputed dirs, ∂/∂u, ∂/∂v), same ray–plane intersection, same
+    box coverage (trapezoid CDF of the straight-edge approximation), same exposure
+    integration and photometry, vectorised over sub-samples and pixels.
+    """
+
+    def __init__(self, p: FitProblem):
+        a = lambda x: np.asarray(x, dtype=float)  # noqa: E731
+        self.K, self.Kr = p.cD0.shape[0], p.cr0.shape[0]
+        self.BD, self.Br, self.rz = a(p.path.basis_D), a(p.path.basis_r), a(p.path.rz)
+        self.W, self.scale_D, self.sigma = a(p.W), float(p.scale_D), a(p.sigma)
+        self.radius = float(p.target.radius_mm)
+        self.obs = [a(o) for o in p.observed]
+        self.n_pixels = sum(o.size for o in self.obs)
+        self.wt = [a(w) for w in p.weight]
+        # Rays as (S, H, W, 3) with S the pixel supersamples.
+        self.rays = [
+            tuple(np.moveaxis(a(x), 2, 0) for x in (c.dirs, c.du, c.dv))
+            + (np.moveaxis(np.asarray(c.ok), 2, 0), a(c.origin))
+            for c in p.crops
+        ]
+
+    @staticmethod
+    def euler(r: np.ndarray) -> np.ndarray:
+        """(M, 3) → (M, 3, 3), R = Rz · Ry · Rx (DESIGN.md)."""
+        cx, sx = np.cos(r[:, 0]), np.sin(r[:, 0])
+        cy, sy = np.cos(r[:, 1]), np.sin(r[:, 1])
+        cz, sz = np.cos(r[:, 2]), np.sin(r[:, 2])
+        return np.stack(
+            [
+                np.stack([cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx], -1),
+                np.stack([sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx], -1),
+                np.stack([-sy, cy * sx, cy * cx], -1),
+            ],
+            -2,
+        )
+
+    def coverage(self, cam: int, r_sub: np.ndarray, D_sub: np.ndarray) -> np.ndarray:
+        """Mean box coverage (H, W) over the sub-sample poses (M, 3)."""
+        dirs, du, dv, ok, origin = self.rays[cam]
+        Rm = self.euler(r_sub)  # (M, 3, 3)
+        o = np.einsum("mij,mi->mj", Rm, origin - D_sub)  # Rᵀ (C − D), (M, 3)
+
+        def rt(v):  # Rᵀ v for v (S, H, W, 3) → (M, S, H, W, 3), one BLAS product
+            return np.matmul(v.reshape(1, -1, 3), Rm).reshape((len(Rm),) + v.shape)
+
+        e, eu, ev = rt(dirs), rt(du), rt(dv)
+        ez = e[..., 2]
+        good = np.abs(ez) > 1e-9
+        k = 1.0 / np.where(good, ez, 1.0)
+        s = -o[:, 2, None, None, None] * k
+        valid = good & (s > 0) & ok[None]
+        s = np.where(valid, s, 0.0)
+        px = o[:, 0, None, None, None] + s * e[..., 0]
+        py = o[:, 1, None, None, None] + s * e[..., 1]
+        wu, wv = eu[..., 2] * k, ev[..., 2] * k
+        pux, puy = s * (eu[..., 0] - e[..., 0] * wu), s * (eu[..., 1] - e[..., 1] * wu)
+        pvx, pvy = s * (ev[..., 0] - e[..., 0] * wv), s * (ev[..., 1] - e[..., 1] * wv)
+        rho = np.sqrt(px * px + py * py)
+        A = px * pux + py * puy
+        B = px * pvx + py * pvy
+        G2 = A * A + B * B
+        ok_g = G2 > 0
+        ig = 1.0 / np.sqrt(np.where(ok_g, G2, 1.0))
+        # Distance inside the edge in pixels, less the edge's mean curvature over the pixel
+        # footprint (|Pᵀ t|² / 24R over |∇ sd|, as render's box edge).
+        Cu, Cv = px * puy - py * pux, px * pvy - py * pvx
+        inv_rho = np.where(rho > 0, 1.0 / np.where(rho > 0, rho, 1.0), 0.0)
+        x = (self.radius - rho) * rho * ig - (Cu * Cu + Cv * Cv) * ig * inv_rho / (
+            24.0 * self.radius
+        )
+        a, b = np.abs(A) * ig, np.abs(B) * ig
+        hi, lo = np.maximum(a, b), np.maximum(np.minimum(a, b), 1e-3)
+        y = -np.abs(x)
+        z1 = np.maximum(y + 0.5 * (hi + lo), 0.0)
+        z2 = np.maximum(y + 0.5 * (hi - lo), 0.0)
+        g = (z1 * z1 - z2 * z2) / (2.0 * hi * lo)
+        cov = np.clip(np.where(x > 0, 1.0 - g, g), 0.0, 1.0)
+        cov = np.where(valid & ok_g, cov, 0.0)
+        return cov.mean(axis=(0, 1))
+
+    def poses(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        K, Kr = self.K, self.Kr
+        cD = z[: 3 * K].reshape(K, 3) * self.scale_D
+        cr = z[3 * K : 3 * K + 2 * Kr].reshape(Kr, 2) * _SCALE_R
+        ph = z[3 * K + 2 * Kr :].reshape(2, 2) * self.sigma[:, None] * np.array([1.0, 10.0])
+        r = np.concatenate([self.Br @ cr, self.rz[:, None]], axis=1)
+        return r, self.BD @ cD, ph
+
+    def residuals(self, z: np.ndarray) -> np.ndarray:
+        r, D, ph = self.poses(z)
+        r_sub, D_sub = self.W @ r, self.W @ D
+        out = []
+        for c in range(2):
+            model = ph[c, 0] + ph[c, 1] * self.coverage(c, r_sub, D_sub)
+            out.append(((self.obs[c] - model) * self.wt[c]).ravel())
+        return np.concatenate(out)
+
+
+# ----------------------------------------------------------------------------- timing
+def _timed(f, *args):
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(f(*args))
+    return out, time.perf_counter() - t0
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--blur", type=float, default=15.0)
+    ap.add_argument("--moments", type=int, default=16)
+    ap.add_argument("--targets", type=int, default=3, help="dots in the capture")
+    ap.add_argument("--fit-dots", type=int, default=None, help="dots fitted (default: all)")
+    ap.add_argument("--scipy-max-nfev", type=int, default=None, help="cap scipy's iterations")
+    ap.add_argument("--quick", action="store_true", help="1 dot fitted, 6 px, 8 moments, capped")
+    args = ap.parse_args(argv)
+    if args.quick:
+        # The scene of tests/test_fit.py (its second dot only sets the common crop size), so
+        # that in a test session the default fits are already compiled.
+        args.seed, args.blur, args.moments, args.targets, args.fit_dots = 1, 6.0, 8, 2, 1
+        args.scipy_max_nfev = args.scipy_max_nfev or 3
+
+    with tempfile.TemporaryDirectory() as tmp:
+        truths, probs, S, size = canonical_problems(
+            Path(tmp) / "cap", args.seed, args.blur, args.moments, args.targets
+        )
+    k = len(truths) if args.fit_dots is None else min(args.fit_dots, len(truths))
+    truths = truths[:k]
+    probs = {name: ps[:k] for name, ps in probs.items()}
+    print(
+        f"canonical problem: {k} dot(s) fitted, {args.blur} px blur, {args.moments} moments × "
+        f"{S} substeps, crops {size[0]}×{size[1]} px, {jax.device_count()} "
+        f"{jax.default_backend()} device(s)"
+    )
+
+    # The port is the same model: compare it with render.mean_coverage at the start.
+    p0 = probs["fixed"][0]
+    port = NumpyModel(p0)
+    Rz = np.asarray(jax.jit(euler_to_matrix)(jnp.asarray(np.asarray(p0.r0))))
+    assert np.allclose(port.euler(np.asarray(p0.r0)), Rz, atol=1e-14)
+    z0 = initial_params(p0)
+    model_gap = float(
+        np.max(
+            np.abs(port.residuals(np.asarray(z0)) - np.asarray(residuals(z0, p0))[: port.n_pixels])
+        )
+    )
+    if not model_gap < 1e-8:
+        print(f"WARNING: the NumPy port differs from render's model by {model_gap:.2e}: update it")
+
+    rows: dict[str, dict] = {}
+
+    def record(name, runs, compile_s, steps_of, D_of, **extra):
+        """Per-dot time after compilation, compile time, median steps, mean path error."""
+        times = [t for _, t in runs]
+        errs = [
+            path_error(np.asarray(D_of(r)), Dt) for (r, _), Dt in zip(runs, truths, strict=True)
+        ]
+        rows[name] = {
+            "fit_s": float(np.mean(times)),
+            "compile_s": None if compile_s is None else float(max(compile_s, 0.0)),
+            "median_steps": float(np.median([steps_of(r) for r, _ in runs])),
+            "error_mm": float(np.mean(errs)),
+            **extra,
+        }
+
+    # The headline: fit.solve with the default config (what `jaxblur fit` runs); and jaxopt
+    # through the same `solve` (same config, same staging, same uncertainty step).
+    for name, cfg in (
+        ("solve (default)", FitConfig()),
+        ("solve, jaxopt", FitConfig(solver="jaxopt")),
+    ):
+        _, first = _timed(solve, probs["default"][0], cfg)
+        runs = [_timed(solve, p, cfg) for p in probs["default"]]
+        # In a warm process (the test suite) `first` is no compilation: compile_s ≈ 0.
+        record(name, runs, first - runs[0][1], lambda r: int(r.steps), lambda r: r.D)
+        if name == "solve (default)":
+            crlb = float(np.mean([float(r.crlb_mm) for r, _ in runs]))
+
+    # The fixed problem (one LM solve, no uncertainty step), three ways.
+    for name, cfg in (
+        ("LM, block custom_jvp", FIXED),
+        ("LM, generic jvp", dataclasses.replace(FIXED, jacobian="generic")),
+    ):
+        _, first = _timed(solve, probs["fixed"][0], cfg)
+        runs = [_timed(solve, p, cfg) for p in probs["fixed"]]
+        record(name, runs, first - runs[0][1], lambda r: int(r.steps), lambda r: r.D)
+    runs = []
+    for p in probs["fixed"]:
+        m = NumpyModel(p)
+        t0 = time.perf_counter()
+        sol = scipy.optimize.least_squares(
+            m.residuals,
+            np.asarray(initial_params(p)),
+            jac="2-point",
+            method="trf",
+            x_scale="jac",
+            ftol=1e-10,
+            xtol=1e-10,
+            gtol=1e-10,
+            max_nfev=args.scipy_max_nfev,
+        )
+        runs.append(((sol, m.poses(sol.x)[1]), time.perf_counter() - t0))
+    record(
+        "scipy trf, NumPy port",
+        runs,
+        None,
+        lambda r: int(r[0].nfev),
+        lambda r: r[1],
+        converged=all(r[0].status > 0 for r, _ in runs),
+    )
+
+    print(f"{'method':24} {'fit s/dot':>10} {'compile s':>10} {'steps':>6} {'error mm':>9}")
+    for name, r in rows.items():
+        c = "-" if r["compile_s"] is None else f"{r['compile_s']:.1f}"
+        print(
+            f"{name:24} {r['fit_s']:>10.3f} {c:>10} {r['median_steps']:>6.0f} {r['error_mm']:>9.4f}"
+        )
+    print(
+        f"CRLB-predicted error {crlb:.4f} mm; NumPy port vs JAX model {model_gap:.1e} "
+        "(whitened residuals); scipy's steps are its iterations"
+        + ("" if rows["scipy trf, NumPy port"]["converged"] else " (capped: not converged)")
+    )
+    head, block = rows["solve (default)"], rows["LM, block custom_jvp"]["fit_s"]
+    figures = {
+        "fit_s_per_target": head["fit_s"],
+        "compile_s": head["compile_s"],
+        "median_steps": head["median_steps"],
+        "vs_scipy": rows["scipy trf, NumPy port"]["fit_s"] / block,
+        "vs_generic": rows["LM, generic jvp"]["fit_s"] / block,
+        "vs_jaxopt": rows["solve, jaxopt"]["fit_s"] / head["fit_s"],
+        "crlb_mm": crlb,
+        "port_gap": model_gap,
+        "methods": rows,
+        "setup": {
+            "dots": k,
+            "blur_px": args.blur,
+            "moments": args.moments,
+            "substeps": S,
+            "crop": list(size),
+            "scipy_max_nfev": args.scipy_max_nfev,
+            "backend": jax.default_backend(),
+        },
+    }
+    print(json.dumps(figures))
+    return figures
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,139 @@
+"""The `jaxblur` command line, in process (`jaxblur.cli.main`): synth → fit → result.json,
+a fit that does not converge, bad inputs as one-line errors naming the culprit, and demo.
+
+The capture is the scene of test_fit.py (two dots, 6 px, 8 moments), written by
+`jaxblur synth`, so the compiled fits are shared within a session.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from jaxblur import cli
+from jaxblur.camera import StereoRig
+from jaxblur.io import load_calibration, save_calibration
+
+SYNTH_ARGS = ["--seed", "1", "--blur", "6", "--moments", "8", "--targets", "2"]
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "cap"
+    assert cli.main(["synth", str(out), *SYNTH_ARGS]) == 0
+    return out
+
+
+def test_synth_then_fit_writes_the_result(folder, tmp_path, capsys):
+    capsys.readouterr()
+    out = tmp_path / "res" / "result.json"
+    assert cli.main(["fit", str(folder), "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr()
+    assert printed.out.strip() == f"wrote {out}: 2 dots fitted (2 converged), 0 skipped"
+    res = json.loads(out.read_text())
+    assert res["moments"] == 8 and len(res["targets"]) == 2
+    assert all(t["converged"] for t in res["targets"])
+    assert [p.name for p in out.parent.iterdir()] == ["result.json"]
+
+
+def test_fit_that_does_not_converge_is_not_passed_off(folder, tmp_path, capsys):
+    out = tmp_path / "result.json"
+    capsys.readouterr()
+    with pytest.warns(UserWarning, match="did not converge") as record:
+        rc = cli.main(["fit", str(folder), "--out", str(out), "--max-steps", "2", "--quiet"])
+    assert rc == 1
+    assert len([w for w in record if "did not converge" in str(w.message)]) == 2
+    assert "(0 converged)" in capsys.readouterr().out
+    res = json.loads(out.read_text())
+    assert [t["converged"] for t in res["targets"]] == [False, False]
+
+
+def _drop_key(path, key: str) -> None:
+    """Rewrite an OpenCV calibration file without `key`."""
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    nodes = {k: fs.getNode(k).mat() for k in ("K1", "D1", "K2", "D2", "R", "T")}
+    fs.release()
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    for k, v in nodes.items():
+        if k != key:
+            fs.write(k, v)
+    fs.startWriteStruct("image_size", cv2.FileNode_SEQ | cv2.FileNode_FLOW)
+    fs.write("", 1920)
+    fs.write("", 1080)
+    fs.endWriteStruct()
+    fs.release()
+
+
+def _resize_calibration(path) -> None:
+    rig = load_calibration(path)
+    save_calibration(path, StereoRig(rig.left, rig.right, (1280, 720)))
+
+
+def _blank_left(path) -> None:
+    rng = np.random.default_rng(0)
+    blank = np.clip(np.rint(20.0 + 2.0 * rng.standard_normal((1080, 1920))), 0, 255)
+    cv2.imwrite(str(path / "left.png"), blank.astype(np.uint8))
+
+
+BAD_INPUTS = {
+    # name: (how to break a copy of the capture, what the one-line error must name)
+    "missing folder": (lambda p: shutil.rmtree(p), ["{p}", "not found"]),
+    "missing capture.json": (lambda p: (p / "capture.json").unlink(), ["capture.json"]),
+    "malformed capture.json": (
+        lambda p: (p / "capture.json").write_text('{"target": '),
+        ["capture.json", "not valid JSON"],
+    ),
+    "capture.json key": (
+        lambda p: (p / "capture.json").write_text(
+            json.dumps({"target": {"kind": "dot", "radius_mm": -5.0, "polarity": "bright"}})
+        ),
+        ["capture.json", "`target.radius_mm`"],
+    ),
+    "calibration key": (
+        lambda p: _drop_key(p / "calibration.yaml", "T"),
+        ["calibration.yaml", "missing key `T`"],
+    ),
+    "image size": (
+        lambda p: _resize_calibration(p / "calibration.yaml"),
+        ["calibration.yaml", "[1280, 720]", "1920×1080"],
+    ),
+    "missing image": (lambda p: (p / "right.png").unlink(), ["right.png", "not found"]),
+    "no dot": (lambda p: _blank_left(p), ["left.png", "no bright dot found"]),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_INPUTS))
+def test_bad_input_is_one_line_naming_it(folder, tmp_path, capsys, case):
+    broken = tmp_path / "cap"
+    shutil.copytree(folder, broken)
+    breaker, names = BAD_INPUTS[case]
+    breaker(broken)
+    capsys.readouterr()
+    assert cli.main(["fit", str(broken), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("jaxblur fit: error: ")
+    for name in names:
+        assert name.format(p=broken) in lines[0], (name, lines[0])
+    assert not (broken / "result.json").exists()
+
+
+def test_demo_prints_the_table(capsys):
+    capsys.readouterr()
+    assert cli.main(["demo", "--targets", "1", "--blur", "6", "--moments", "8", "--quiet"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    head = next(i for i, line in enumerate(out) if line.split()[:3] == ["dot", "initial", "mm"])
+    assert out[head].split() == ["dot", "initial", "mm", "fitted", "mm", "CRLB", "mm"] + [
+        "steps",
+        "conv",
+        "s",
+    ]
+    row = out[head + 1].split()
+    assert row[0] == "0" and row[5] == "True"
+    initial, fitted, crlb = map(float, row[1:4])
+    assert fitted <= 3.0 * crlb and fitted <= initial / 5.0

@@ -1,0 +1,248 @@
+"""The fit against synthetic truth: accuracy vs the Cramér–Rao bound, solver agreement,
+non-convergence reported as such, batched and sharded fits equal to single ones.
+
+The truth is rendered by `jaxblur.synth` at much higher fidelity than the fit's model (hard
+edges, 8×8 supersamples, 256 time samples on the continuous path), never by the fit's own
+renderer. Compilation dominates on CPU, so one small capture (two dots, 6 px of blur, 8
+moments) is synthesised once, its problems are built once the way `pipeline.fit_capture`
+builds them (one crop size, one substep count: one compilation), and every test reuses
+them; each distinct `FitConfig` costs one compilation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import os
+import pickle
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from jaxblur import synth
+from jaxblur.fit import (
+    FitConfig,
+    FitProblem,
+    FitResult,
+    solve,
+    stack_problems,
+)
+from jaxblur.io import Capture, load_capture
+from jaxblur.metrics import path_error
+from jaxblur.pipeline import prepare_capture
+
+SEED, BLUR, MOMENTS, N_TARGETS = 1, 6.0, 8, 2
+# Measured (seed 1, 2 CPU cores): path errors 0.027 mm for both dots, 1.2–1.3× the CRLB
+# prediction, initial errors ~0.7 mm (≥ 24× larger). The bounds leave room for noise in
+# other seeds without letting a biased or stuck fit through.
+CRLB_FACTOR = 3.0
+INITIAL_FACTOR = 5.0
+
+
+def capture_problems(
+    capture: Capture, config: FitConfig, moments: int
+) -> tuple[list[FitProblem], list[np.ndarray]]:
+    """Problems for every dot of `capture`, built by `pipeline.prepare_capture` (one crop
+    size, substep count and window for all: one compiled fit), and each dot's left-image
+    centroid (to pair fits with truth)."""
+    prep = prepare_capture(capture, config, moments=moments)
+    return prep.problems, [np.asarray(t.left.centroid) for t in prep.targets]
+
+
+def true_path(truth: dict, centroid: np.ndarray) -> np.ndarray:
+    """The true moments (N, 3) of the synthetic dot nearest to a detected left centroid."""
+    d = [np.linalg.norm(np.asarray(t["left_px"]) - centroid) for t in truth["targets"]]
+    k = int(np.argmin(d))
+    assert d[k] < 10.0, f"no synthetic dot near the detection at {centroid}"
+    return np.array([m["D_mm"] for m in truth["targets"][k]["moments"]])
+
+
+# The child of the sharding test: it fits the pickled batch on 2 host devices.
+_SHARDED_CHILD = textwrap.dedent(
+    """
+    import pickle, sys
+    import jax
+    import numpy as np
+    import jaxblur  # noqa: F401  (float64)
+    from jaxblur.fit import fit_batch
+
+    assert jax.device_count() == 2, jax.devices()
+    with open(sys.argv[1], "rb") as f:
+        problems, config = pickle.load(f)
+    res = fit_batch(problems, config)
+    np.savez(
+        sys.argv[2],
+        D=np.asarray(res.D),
+        D_sd=np.asarray(res.D_sd),
+        converged=np.asarray(res.converged),
+        devices=jax.device_count(),
+        shards=len(res.D.sharding.device_set),
+    )
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """(truth, problems, true paths, sharded child) of one small canonical capture.
+
+    The batch of all problems is handed at once to a child process with 2 forced host
+    devices (`fit_batch`, sharded): it compiles and fits while this process does the
+    single fits, so the two compilations overlap on the 2 cores.
+    """
+    tmp = tmp_path_factory.mktemp("fit")
+    truth = synth.synthesize(
+        tmp / "cap", seed=SEED, blur_px=BLUR, moments=MOMENTS, n_targets=N_TARGETS
+    )
+    capture = load_capture(tmp / "cap")
+    problems, centroids = capture_problems(capture, FitConfig(), MOMENTS)
+    assert len(problems) == N_TARGETS
+    with open(tmp / "problems.pkl", "wb") as f:
+        pickle.dump((stack_problems(problems), FitConfig()), f)
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (
+        env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    ).strip()
+    env["JAX_PLATFORMS"] = "cpu"
+    child = subprocess.Popen(
+        [sys.executable, "-c", _SHARDED_CHILD, str(tmp / "problems.pkl"), str(tmp / "out.npz")],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        yield truth, problems, [true_path(truth, c) for c in centroids], (child, tmp / "out.npz")
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.communicate()
+
+
+@pytest.fixture(scope="module")
+def fits(scene) -> list[FitResult]:
+    """The default fit of every dot, one at a time (one compilation for all)."""
+    _, problems, _, _ = scene
+    assert jax.device_count() == 1
+    return [jax.block_until_ready(solve(p)) for p in problems]
+
+
+# ------------------------------------------------------------------------------ accuracy
+def test_fit_recovers_the_synthetic_truth(scene, fits):
+    _, _, true_paths, _ = scene
+    for k, (res, Dt) in enumerate(zip(fits, true_paths, strict=True)):
+        err = path_error(np.asarray(res.D), Dt)
+        err0 = path_error(np.asarray(res.D0), Dt)
+        crlb = float(res.crlb_mm)
+        assert bool(res.converged), f"dot {k}: not converged in {int(res.steps)} steps"
+        assert err <= CRLB_FACTOR * crlb, f"dot {k}: {err:.4f} mm > {CRLB_FACTOR} × CRLB {crlb:.4f}"
+        assert err <= err0 / INITIAL_FACTOR, f"dot {k}: {err:.4f} mm vs initial {err0:.4f} mm"
+
+
+def test_uncertainty_is_consistent(fits):
+    for res in fits:
+        sd = np.asarray(res.D_sd)
+        assert sd.shape == (MOMENTS, 3) and np.all(np.isfinite(sd)) and np.all(sd > 0)
+        # D_sd is the square root of D_cov's diagonal, and D_cov is symmetric PSD.
+        cov = np.asarray(res.D_cov)
+        np.testing.assert_allclose(np.sqrt(np.diagonal(cov, axis1=1, axis2=2)), sd, rtol=1e-10)
+        np.testing.assert_allclose(cov, np.swapaxes(cov, 1, 2), atol=1e-15)
+        assert np.all(np.linalg.eigvalsh(cov) > -1e-12)
+        # crlb_mm = mean_i E‖e_i‖ ≤ mean_i sqrt(E‖e_i‖²) = mean_i ‖sd_i‖ (Jensen), and not
+        # far below it for a 3-D Gaussian (≥ ~0.8 of it); 512 Monte Carlo draws: ±5 %.
+        rms = float(np.mean(np.linalg.norm(sd, axis=-1)))
+        assert 0.6 * rms <= float(res.crlb_mm) <= 1.05 * rms
+        # The residuals are at the noise level: the model explains the image.
+        assert 0.8 <= float(res.residual_rms) / float(res.noise_sigma) <= 1.3
+
+
+def test_jaxopt_agrees_with_optimistix(scene, fits):
+    _, problems, _, _ = scene
+    res = solve(problems[0], FitConfig(solver="jaxopt"))
+    assert bool(res.converged)
+    diff = float(np.max(np.abs(np.asarray(res.D) - np.asarray(fits[0].D))))
+    assert diff <= 1e-3, f"jaxopt and optimistix differ by {diff:.2e} mm"
+
+
+def test_non_convergence_is_reported(scene, fits):
+    _, problems, true_paths, _ = scene
+    res = solve(problems[1], FitConfig(max_steps=2))
+    assert not bool(res.converged)
+    # Not a silent success either: it stopped far from where the full fit goes.
+    assert path_error(np.asarray(res.D), true_paths[1]) > 2.0 * path_error(
+        np.asarray(fits[1].D), true_paths[1]
+    )
+
+
+# ------------------------------------------------------------------------------ batches
+def test_stack_problems_refuses_mismatched_shapes(scene):
+    _, problems, _, _ = scene
+    # Another substep count: the sample matrix W has another shape.
+    other = dataclasses.replace(problems[1], W=problems[1].W[:-1])
+    with pytest.raises(ValueError, match="problem 1 differs"):
+        stack_problems([problems[0], other])
+
+
+def test_capture_problems_share_one_window_and_stack(scene):
+    # The pipeline gives every dot the same static sizes, so they share one compiled fit
+    # and stack for fit_batch; a problem with another window is refused by name.
+    _, problems, _, _ = scene
+    wins = {c.window for p in problems for c in p.crops}
+    assert len(wins) == 1, wins
+    stack_problems(problems)
+    crops = tuple(c.with_window((c.window or 48) - 4) for c in problems[1].crops)
+    with pytest.raises(ValueError, match="problem 1 differs"):
+        stack_problems([problems[0], dataclasses.replace(problems[1], crops=crops)])
+
+
+def test_sharded_batch_equals_single_fits(scene, fits):
+    """`fit_batch(stack_problems(...))` over 2 devices gives each dot's `solve` result.
+
+    Measured: 6e-9 mm between the vmapped batch and the single fits (the LM iterates agree
+    to rounding; a vmapped while loop only freezes the finished members), and no
+    difference between one and two devices.
+    """
+    child, out = scene[3]
+    try:
+        log, _ = child.communicate(timeout=420)
+    except subprocess.TimeoutExpired:
+        child.kill()
+        raise
+    assert child.returncode == 0, log
+    got = np.load(out)
+    assert int(got["devices"]) == 2
+    assert int(got["shards"]) == 2, "the batch was not split over both devices"
+    for k, one in enumerate(fits):
+        np.testing.assert_allclose(got["D"][k], np.asarray(one.D), atol=1e-7, rtol=0)
+        np.testing.assert_allclose(got["D_sd"][k], np.asarray(one.D_sd), rtol=1e-5)
+        assert bool(got["converged"][k]) == bool(one.converged)
+
+
+# ------------------------------------------------------------------------------ the benchmark
+BENCH = Path(__file__).resolve().parents[1] / "experiments" / "bench_fit.py"
+
+
+def test_bench_fit_quick(capsys):
+    """experiments/bench_fit.py runs (small: the scene above, so its fits are compiled)."""
+    spec = importlib.util.spec_from_file_location("bench_fit", BENCH)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    figures = bench.main(["--quick"])
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert json.loads(last) == json.loads(json.dumps(figures))
+    for key in ("fit_s_per_target", "median_steps", "vs_scipy", "vs_generic"):
+        assert figures[key] > 0, key
+    assert figures["compile_s"] >= 0  # ≈ 0 here: the fits above compiled the default solve
+    # The NumPy port is the same model as render's (whitened residuals at the start).
+    assert figures["port_gap"] < 1e-8, "update NumpyModel in bench_fit.py to render's model"
+    # Equal accuracy: every method that ran to convergence reached the noise's bound.
+    errs = {
+        name: m["error_mm"] for name, m in figures["methods"].items() if m.get("converged", True)
+    }
+    assert len(errs) >= 4 and max(errs.values()) <= 3.0 * figures["crlb_mm"], errs

@@ -1,0 +1,216 @@
+"""Capture folder → `fit_capture` → result.json: the output contract, atomic writing, and the
+inputs that must not be fitted silently (dots cut by the border, saturated pixels, no dot).
+
+One small canonical capture (the same scene as test_fit.py: two dots, 6 px of blur, 8
+moments, so the compiled fit is shared within a session) is fitted once; a second one with
+the same dots saturated and a third dot cut by the image border is fitted once more.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+import jaxblur
+from jaxblur import synth
+from jaxblur.detect import DetectionError
+from jaxblur.fit import FitConfig, prepare_problem
+from jaxblur.io import load_capture, write_capture, write_result
+from jaxblur.metrics import path_error
+from jaxblur.pipeline import fit_capture, result_dict
+from jaxblur.render import DotTarget
+
+SEED, BLUR, MOMENTS, N_TARGETS = 1, 6.0, 8, 2
+CRLB_FACTOR = 3.0  # see test_fit.py: measured 1.2–1.3× on this scene
+
+
+def _true_paths(truth: dict) -> list[np.ndarray]:
+    return [np.array([m["D_mm"] for m in t["moments"]]) for t in truth["targets"]]
+
+
+def _nearest_error(D: np.ndarray, truths: list[np.ndarray]) -> float:
+    """Path error against the nearest true path (detection order need not be synthesis order)."""
+    return min(path_error(D, Dt) for Dt in truths)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """(folder, truth, capture, fitted, skipped, result.json path) of one fitted capture."""
+    tmp = tmp_path_factory.mktemp("pipeline")
+    folder = tmp / "cap"
+    truth = synth.synthesize(folder, seed=SEED, blur_px=BLUR, moments=MOMENTS, n_targets=N_TARGETS)
+    capture = load_capture(folder)
+    fitted, skipped = fit_capture(capture, progress=False)
+    out = tmp / "out" / "result.json"
+    write_result(out, result_dict(capture, fitted, skipped))
+    return folder, truth, capture, fitted, skipped, out
+
+
+# ---------------------------------------------------------------------------- the contract
+def test_result_json_follows_the_contract(run):
+    folder, _, _, _, _, out = run
+    res = json.loads(out.read_text())
+    assert {"jaxblur_version", "capture", "moments", "targets", "skipped"} <= set(res)
+    assert res["jaxblur_version"] == jaxblur.__version__
+    assert res["capture"] == str(folder)
+    assert res["moments"] == MOMENTS
+    assert res["skipped"] == []
+    assert [t["id"] for t in res["targets"]] == list(range(N_TARGETS))
+    t_i = (np.arange(1, MOMENTS + 1) - 0.5) / MOMENTS
+    for tg in res["targets"]:
+        assert {
+            "id",
+            "left_px",
+            "right_px",
+            "converged",
+            "steps",
+            "residual_rms",
+            "noise_sigma",
+            "moments",
+            "initial_moments",
+        } <= set(tg)
+        assert len(tg["left_px"]) == 2 and len(tg["right_px"]) == 2
+        assert tg["converged"] is True
+        assert isinstance(tg["steps"], int) and tg["steps"] > 0
+        assert tg["noise_sigma"] > 0 and tg["residual_rms"] > 0
+        for key, fields in (
+            ("moments", {"t", "D_mm", "r_rad", "D_sd_mm"}),
+            ("initial_moments", {"t", "D_mm", "r_rad"}),
+        ):
+            ms = tg[key]
+            assert len(ms) == MOMENTS
+            assert all(set(m) >= fields for m in ms)
+            np.testing.assert_allclose([m["t"] for m in ms], t_i, rtol=0, atol=1e-15)
+            for f in fields - {"t"}:
+                a = np.array([m[f] for m in ms], dtype=float)
+                assert a.shape == (MOMENTS, 3) and np.all(np.isfinite(a)), (key, f)
+        sd = np.array([m["D_sd_mm"] for m in tg["moments"]])
+        assert np.all(sd > 0)
+        # Depth is the weakest direction of a stereo pair 1 m away with a 300 mm baseline.
+        assert np.all(sd[:, 2] > sd[:, 0])
+
+
+def test_result_json_paths_match_the_truth(run):
+    _, truth, _, _, _, out = run
+    truths = _true_paths(truth)
+    for tg in json.loads(out.read_text())["targets"]:
+        D = np.array([m["D_mm"] for m in tg["moments"]])
+        D0 = np.array([m["D_mm"] for m in tg["initial_moments"]])
+        err = _nearest_error(D, truths)
+        assert err <= CRLB_FACTOR * tg["crlb_mm"], (err, tg["crlb_mm"])
+        assert err <= _nearest_error(D0, truths) / 5.0
+
+
+# ---------------------------------------------------------------------------- atomic writes
+def test_write_result_leaves_no_temporary_file(run, tmp_path):
+    _, _, capture, fitted, skipped, _ = run
+    path = tmp_path / "result.json"
+    write_result(path, result_dict(capture, fitted, skipped))
+    write_result(path, result_dict(capture, fitted[:1], skipped))  # replaces
+    assert [p.name for p in tmp_path.iterdir()] == ["result.json"]
+    assert len(json.loads(path.read_text())["targets"]) == 1
+
+
+@pytest.mark.parametrize("fail", ["fsync", "replace"])
+def test_a_failed_write_keeps_the_old_result(run, tmp_path, monkeypatch, fail):
+    _, _, capture, fitted, skipped, _ = run
+    path = tmp_path / "result.json"
+    write_result(path, result_dict(capture, fitted[:1], skipped))
+    before = path.read_bytes()
+
+    def boom(*args, **kwargs):
+        raise OSError(f"simulated failure in os.{fail}")
+
+    # After the temporary file is written (fsync) or just before it replaces the old one.
+    monkeypatch.setattr(os, fail, boom)
+    with pytest.raises(OSError, match="simulated"):
+        write_result(path, result_dict(capture, fitted, skipped))
+    monkeypatch.undo()
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["result.json"]
+
+
+# ---------------------------------------------------------------------------- hard inputs
+BORDER_DOT_MM = (120.0, -213.0, 1000.0)  # its image crosses the top border of both images
+SATURATING_CONTRAST = 300.0  # dot at 320 gray levels: clipped to 255 in its core
+
+
+@pytest.fixture(scope="module")
+def hard(run, tmp_path_factory):
+    """The same two dots, saturated, plus a static dot cut by the top image border."""
+    _, truth, _, _, _, _ = run
+    rig = synth.canonical_rig(SEED)
+    paths = [synth.HelicalPath.from_dict(t["path"]) for t in truth["targets"]]
+    paths.append(synth.HelicalPath.static(BORDER_DOT_MM))
+    left, right = synth.render_capture(rig, paths, seed=SEED, contrast=SATURATING_CONTRAST)
+    folder = tmp_path_factory.mktemp("hard") / "cap"
+    write_capture(
+        folder,
+        rig,
+        left,
+        right,
+        {"target": {"kind": "dot", "radius_mm": 5.0, "polarity": "bright"}, "moments": MOMENTS},
+    )
+    capture = load_capture(folder)
+    with pytest.warns(UserWarning, match="touches the image border: skipped"):
+        fitted, skipped = fit_capture(capture, progress=False)
+    return truth, capture, fitted, skipped
+
+
+def test_border_dot_is_skipped_and_listed(hard):
+    _, capture, fitted, skipped = hard
+    assert len(fitted) == N_TARGETS
+    assert [s["reason"] for s in skipped] == ["touches_border"]
+    u, v = skipped[0]["left_px"]
+    assert v < 15.0, "the skipped dot is the one at the top border"
+    res = result_dict(capture, fitted, skipped)
+    assert res["skipped"] == skipped and len(res["targets"]) == N_TARGETS
+
+
+def test_saturated_pixels_are_masked(hard):
+    _, capture, fitted, _ = hard
+    for f in fitted:
+        assert "saturated" in f.target.flags
+        (u0, v0, w, h), _ = f.windows
+        crop = capture.left[v0 : v0 + h, u0 : u0 + w]
+        problem, _ = prepare_problem(
+            capture.rig,
+            (capture.left, capture.right),
+            f.windows,
+            DotTarget(capture.radius_mm),
+            np.asarray(f.result.r0),
+            np.asarray(f.result.D0),
+            FitConfig(),
+            levels=(0.0, 255.0),
+        )
+        weight = np.asarray(problem.weight[0])
+        clipped = crop >= 255
+        assert clipped.sum() >= 20, "the scene must saturate for this test to mean anything"
+        assert np.all(weight[clipped] == 0.0)
+        assert np.all(weight[~clipped] > 0.0)
+
+
+def test_saturated_dots_are_still_fitted(hard):
+    truth, _, fitted, _ = hard
+    truths = _true_paths(truth)
+    for f in fitted:
+        err = _nearest_error(np.asarray(f.result.D), truths)
+        assert bool(f.result.converged)
+        assert err <= CRLB_FACTOR * float(f.result.crlb_mm), (err, float(f.result.crlb_mm))
+        # The clipped core carries no information, so the bound is looser than unclipped.
+        assert float(f.result.residual_rms) <= 1.3 * float(f.result.noise_sigma)
+
+
+def test_no_dot_found_names_the_image(run, tmp_path):
+    folder = tmp_path / "blank"
+    shutil.copytree(run[0], folder)
+    rng = np.random.default_rng(0)
+    blank = np.clip(np.rint(20.0 + 2.0 * rng.standard_normal((1080, 1920))), 0, 255)
+    cv2.imwrite(str(folder / "left.png"), blank.astype(np.uint8))
+    with pytest.raises(DetectionError, match=r"no bright dot found in .*left\.png"):
+        fit_capture(load_capture(folder), progress=False)
