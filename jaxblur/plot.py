@@ -75,6 +75,13 @@ def new_figure(**kwargs) -> Figure:
     return Figure(layout="constrained", **kwargs)
 
 
+def _default_mode() -> int:
+    """0o666 less the process umask: the mode a plain open() would give a new file."""
+    um = os.umask(0)
+    os.umask(um)
+    return 0o666 & ~um
+
+
 def save_figure(fig: Figure, path: str | os.PathLike, *, dpi: int = 110) -> Path:
     """Write `fig` to `path` atomically: a temporary sibling file, then `os.replace`.
 
@@ -92,6 +99,7 @@ def save_figure(fig: Figure, path: str | os.PathLike, *, dpi: int = 110) -> Path
     try:
         with os.fdopen(fd, "wb") as fh:
             fig.savefig(fh, format=fmt, dpi=dpi)
+        os.chmod(tmp, _default_mode())  # mkstemp makes 0600; give the usual permissions
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
