@@ -293,6 +293,16 @@ def _config_from_args(args) -> FitConfig:
     return FitConfig(path=args.path, solver=args.solver, max_steps=args.max_steps)
 
 
+def _fit_from_args(capture: Capture, args) -> tuple[list[FittedTarget], list[dict]]:
+    return fit_capture(
+        capture,
+        _config_from_args(args),
+        moments=args.moments,
+        batch=args.batch,
+        progress=not args.quiet,
+    )
+
+
 def _add_common(p: argparse.ArgumentParser):
     p.add_argument("--moments", type=int, default=None, help="moments N (default: capture.json's)")
     p.add_argument("--path", default="poly", choices=["poly", "spline", "free"], help="path model")
@@ -318,13 +328,7 @@ def add_fit_arguments(p: argparse.ArgumentParser) -> None:
 
 def _run_fit(args) -> int:
     capture = load_capture(args.capture)
-    fitted, skipped = fit_capture(
-        capture,
-        _config_from_args(args),
-        moments=args.moments,
-        batch=args.batch,
-        progress=not args.quiet,
-    )
+    fitted, skipped = _fit_from_args(capture, args)
     if not fitted:
         raise ValueError(f"{args.capture}: no dot could be fitted ({len(skipped)} skipped)")
     out = args.out or (args.capture / "result.json")
@@ -366,13 +370,7 @@ def _run_demo(args) -> int:
             moments=args.moments or 16,
         )
         capture = load_capture(folder)
-        fitted, skipped = fit_capture(
-            capture,
-            _config_from_args(args),
-            moments=args.moments,
-            batch=args.batch,
-            progress=not args.quiet,
-        )
+        fitted, skipped = _fit_from_args(capture, args)
         write_result(folder / "result.json", result_dict(capture, fitted, skipped))
         true_paths = [np.array([m["D_mm"] for m in tt["moments"]]) for tt in truth["targets"]]
         head = ("dot", "initial mm", "fitted mm", "CRLB mm", "steps", "conv", "s")
