@@ -39,10 +39,10 @@ def test_table1_quick(tmp_path, capsys):
     assert row["n_dots"] == "1/1"
     for key in table1.COLUMNS[:8]:
         assert isinstance(row[key], float) and math.isfinite(row[key]), (key, row[key])
-    # The fit must improve on the initial (streak-end) path by a wide margin, and land
-    # near the Cramér–Rao prediction (a loose factor: one dot is one draw).
-    assert row["eps_optimized_mm"] < 0.25 * row["eps_initial_mm"], row
-    assert row["eps_optimized_mm"] < 5.0 * row["crlb_mm"], row
+    # Issue 6's bar for --quick rows: ε_j ≤ 1.3 × the Cramér–Rao figure and ≤ ε_i / 5.
+    # Measured for this row (seed 0, 8 px): ε_j 0.0159 mm, CRLB 0.0222 mm, ε_i 0.723 mm.
+    assert row["eps_optimized_mm"] <= row["eps_initial_mm"] / 5.0, row
+    assert row["eps_optimized_mm"] <= 1.3 * row["crlb_mm"], row
     assert 0.0 < row["blur_degree"] < 1.0
     # SMP, the fit's own model, explains the data at the noise level; PMP not better.
     assert row["smp_rms"] < 1.3 * row["noise_sigma"], row
