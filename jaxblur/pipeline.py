@@ -8,6 +8,7 @@ substep count, so the fit compiles once per capture and not once per dot.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 import warnings
@@ -111,6 +112,7 @@ class PreparedCapture:
     problems: list[FitProblem]
     skipped: list[dict]
     substeps: int
+    alternatives: list[FitProblem] = dataclasses.field(default_factory=list)
 
 
 def prepare_capture(
@@ -171,24 +173,61 @@ def prepare_capture(
         for cam in capture.rig.cameras
     )
     sat = float(2**capture.bit_depth - 1)
-    problems, windows = [], []
+    problems, alternatives, windows = [], [], []
     for tg, (r0, D0) in zip(usable, inits, strict=True):
         win = (_window(tg.crop_left, (w, h), shape), _window(tg.crop_right, (w, h), shape))
-        prob, _ = prepare_problem(
-            capture.rig,
-            (capture.left, capture.right),
-            win,
-            target,
-            r0,
-            D0,
-            config,
-            levels=(0.0, sat),
-            substeps=S,
-            window=window,
-        )
-        problems.append(prob)
+
+        def problem(D0_, r0=r0, win=win):
+            return prepare_problem(
+                capture.rig,
+                (capture.left, capture.right),
+                win,
+                target,
+                r0,
+                D0_,
+                config,
+                levels=(0.0, sat),
+                substeps=S,
+                window=window,
+            )[0]
+
+        problems.append(problem(D0))
+        alternatives.append(problem(_constant_depth_start(capture, tg, D0)))
         windows.append(win)
-    return PreparedCapture(usable, windows, problems, skipped, S)
+    return PreparedCapture(usable, windows, problems, skipped, S, alternatives)
+
+
+def _constant_depth_start(capture: Capture, tg: Target, D0: np.ndarray) -> np.ndarray:
+    """A second start: the initial path's image in the left camera, at one depth.
+
+    On short streaks the streak-end start is unreliable in depth: a tilted dot's ellipse
+    reads as ~5 px of motion, with different axes in the two views, so the two "ends"
+    triangulate at different depths (12 mm apart on a 3 px capture), and the images
+    hardly constrain that depth trend afterwards. This start keeps the lateral motion and
+    puts every moment at the depth of the triangulated blob centres.
+    """
+    cam = capture.rig.left
+    Xc = np.asarray(capture.rig.triangulate(tg.left.centroid, tg.right.centroid))
+    z = float(cam.depth(Xc))
+    _, dirs, _ = cam.pixel_rays(cam.project(D0))
+    dirs = np.asarray(dirs)
+    # Rays from the camera centre, scaled to camera-frame depth z (their z component is 1).
+    return np.asarray(cam.center) + z * dirs
+
+
+def _better(a: FitResult, b: FitResult) -> FitResult:
+    """Of two fits of the same dot, the one with the smaller BIC (χ² + k ln n), elementwise;
+    within 2 of each other (no evidence either way), the second (`b`)."""
+    ln_n = np.log(1e4)  # the same pixels for both: only χ² and the kept degree differ
+    bic_a = a.chi2 + 3.0 * a.degree * ln_n
+    bic_b = b.chi2 + 3.0 * b.degree * ln_n
+    pick_a = bic_a < bic_b - 2.0
+
+    def pick(x, y):
+        m = pick_a.reshape(pick_a.shape + (1,) * (x.ndim - pick_a.ndim))
+        return jax.numpy.where(m, x, y)
+
+    return jax.tree.map(pick, a, b)
 
 
 def fit_capture(
@@ -201,6 +240,8 @@ def fit_capture(
 ) -> tuple[list[FittedTarget], list[dict]]:
     """Detect, match and fit every dot of a capture (`prepare_capture`, then the fits).
 
+    Each dot is fitted from two starts (the streak-end path, and its left image at the
+    depth of the triangulated blob centres) and the fit with the smaller BIC is kept.
     Returns (fitted targets, skipped targets with reasons). `batch=True` fits all dots at
     once with `fit.fit_batch` (vmapped, sharded over devices); otherwise one by one with a
     progress bar. A fit that did not converge warns and keeps `converged=False`.
@@ -214,6 +255,7 @@ def fit_capture(
     if batch:
         t0 = time.perf_counter()
         res = fit_batch(stack_problems(problems), config)
+        res = _better(res, fit_batch(stack_problems(prep.alternatives), config))
         jax.block_until_ready(res)
         dt = (time.perf_counter() - t0) / len(problems)
         for k, (tg, win) in enumerate(zip(usable, windows, strict=True)):
@@ -221,9 +263,10 @@ def fit_capture(
             fitted.append(FittedTarget(k, tg, win, one, dt))
     else:
         bar = _Progress(len(problems), "fitting dots", progress)
-        for k, (tg, win, prob) in enumerate(zip(usable, windows, problems, strict=True)):
+        starts = zip(usable, windows, problems, prep.alternatives, strict=True)
+        for k, (tg, win, prob, alt) in enumerate(starts):
             t0 = time.perf_counter()
-            res = solve(prob, config)
+            res = _better(solve(prob, config), solve(alt, config))
             jax.block_until_ready(res)
             dt = time.perf_counter() - t0
             fitted.append(FittedTarget(k, tg, win, res, dt))
