@@ -54,6 +54,7 @@ __all__ = [
     "FitResult",
     "estimate_noise",
     "prepare_problem",
+    "moment_step_px",
     "residuals",
     "initial_params",
     "solve",
@@ -184,6 +185,16 @@ def estimate_noise(crop: np.ndarray, border: int = 3) -> tuple[float, float]:
     return mu, max(sd, 0.5)
 
 
+def moment_step_px(rig: StereoRig, D: np.ndarray) -> float:
+    """The largest image motion (px) between consecutive moments of a path, in either camera
+    (what `render.substeps_for` needs to choose the exposure sub-samples)."""
+    step = 0.0
+    for cam in rig.cameras:
+        uv = np.asarray(cam.project(jnp.asarray(D)))
+        step = max(step, float(np.max(np.linalg.norm(np.diff(uv, axis=0), axis=-1), initial=0.0)))
+    return step
+
+
 def prepare_problem(
     rig: StereoRig,
     images: tuple[np.ndarray, np.ndarray],
@@ -244,13 +255,7 @@ def prepare_problem(
         sig.append(s0)
         phot.append(b0)
     # Sub-samples: enough that the dot moves ≤ 0.5 px between them on the initial path.
-    uvl = np.asarray(rig.left.project(jnp.asarray(D0)))
-    uvr = np.asarray(rig.right.project(jnp.asarray(D0)))
-    step_px = max(
-        np.max(np.linalg.norm(np.diff(uvl, axis=0), axis=-1), initial=0.0),
-        np.max(np.linalg.norm(np.diff(uvr, axis=0), axis=-1), initial=0.0),
-    )
-    S = substeps or config.substeps or substeps_for(step_px)
+    S = substeps or config.substeps or substeps_for(moment_step_px(rig, D0))
     W = jnp.asarray(sample_matrix(n, S))
     cD0, cr0 = path.fit_coefficients(jnp.asarray(r0), jnp.asarray(D0))
     r_init, D_init = path.poses(cD0, cr0)

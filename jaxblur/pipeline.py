@@ -25,6 +25,7 @@ from .fit import (
     FitProblem,
     FitResult,
     fit_batch,
+    moment_step_px,
     prepare_problem,
     solve,
     stack_problems,
@@ -161,12 +162,7 @@ def prepare_capture(
     h = _round_up(max(max(t.crop_left.height, t.crop_right.height) for t in usable))
     target = DotTarget(capture.radius_mm, capture.polarity)
     inits = [initial_path(capture.rig, t.left, t.right, n, capture.radius_mm) for t in usable]
-    step = 0.0
-    for _r0, D0 in inits:
-        for cam in capture.rig.cameras:
-            uv = np.asarray(cam.project(D0))
-            step = max(step, float(np.max(np.linalg.norm(np.diff(uv, axis=0), axis=-1), initial=0)))
-    S = config.substeps or substeps_for(step)
+    S = config.substeps or substeps_for(max(moment_step_px(capture.rig, D0) for _r0, D0 in inits))
     window = max(
         window_for(cam, target, D0, margin_px=6.0)
         for _r0, D0 in inits
