@@ -54,6 +54,7 @@ __all__ = [
     "FitResult",
     "estimate_noise",
     "prepare_problem",
+    "monocular",
     "moment_step_px",
     "residuals",
     "initial_params",
@@ -140,6 +141,12 @@ class FitProblem(eqx.Module):
     D0: Float[Array, "N 3"]
     smooth_weight: Float[Array, ""]
     pin: Float[Array, "P"]
+    # A soft prior on each moment's depth along one camera's axis (`monocular`; weight 0
+    # in the stereo fit): (D_i − origin)·axis − ref, in mm, times weight.
+    depth_axis: Float[Array, "3"]
+    depth_origin: Float[Array, "3"]
+    depth_ref: Float[Array, ""]
+    depth_weight: Float[Array, ""]
 
 
 class FitResult(eqx.Module):
@@ -289,8 +296,41 @@ def prepare_problem(
         D0=jnp.asarray(D_init),
         smooth_weight=jnp.asarray(1.0 / config.smoothness_mm if config.path == "free" else 0.0),
         pin=jnp.zeros(3 * cD0.shape[0] + 2 * cr0.shape[0] + 4),
+        depth_axis=jnp.asarray(rig.left.R)[2],
+        depth_origin=jnp.asarray(rig.left.center),
+        depth_ref=jnp.asarray(z),
+        depth_weight=jnp.asarray(0.0),
     )
     return problem, S
+
+
+def monocular(
+    problem: FitProblem, camera: int, rig: StereoRig, depth_sd_mm: float = 1.0
+) -> FitProblem:
+    """The problem restricted to one camera's crop (the other's pixels weighted 0).
+
+    One view fixes the dot's image path but hardly its depth (only through the dot's
+    size, ~0.01 px per mm at 1 m), so a soft prior holds every moment's depth along that
+    camera's axis near the start's mean depth (sd `depth_sd_mm`); without it LM wanders
+    along the null direction for hundreds of steps. Same shapes as the stereo problem: the
+    same compiled fit serves both. Used by `jaxblur.pipeline` to start the stereo fit from
+    each view's own path (robust against the wrong left ↔ right pairing of moments that a
+    straight start falls into on folded or short streaks).
+    """
+    if camera not in (0, 1):
+        raise ValueError(f"`camera={camera!r}` must be 0 (left) or 1 (right)")
+    cam = rig.cameras[camera]
+    axis = jnp.asarray(cam.R)[2]  # the optical axis in the world frame
+    origin = jnp.asarray(cam.center)
+    weight = tuple(w if c == camera else jnp.zeros_like(w) for c, w in enumerate(problem.weight))
+    return dataclasses.replace(
+        problem,
+        weight=weight,
+        depth_axis=axis,
+        depth_origin=origin,
+        depth_ref=jnp.mean((problem.D0 - origin) @ axis),
+        depth_weight=jnp.asarray(1.0 / depth_sd_mm),
+    )
 
 
 # ----------------------------------------------------------------------------- residuals
@@ -332,6 +372,9 @@ def residuals(
     # Smoothness prior (path="free"; weight 0 otherwise): second differences of D.
     d2 = D[2:] - 2.0 * D[1:-1] + D[:-2]
     out.append((problem.smooth_weight * d2).ravel())
+    # Depth prior (`monocular` fits only; weight 0 otherwise).
+    depth = (D - problem.depth_origin) @ problem.depth_axis
+    out.append(problem.depth_weight * (depth - problem.depth_ref))
     # Pinned parameters (degree selection): a stiff residual holds them at their start.
     out.append(problem.pin * (z - _pack(problem.cD0, problem.cr0, problem.phot0, problem)))
     return jnp.concatenate(out)

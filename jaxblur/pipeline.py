@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from . import __version__
@@ -26,6 +27,7 @@ from .fit import (
     FitResult,
     fit_batch,
     moment_step_px,
+    monocular,
     prepare_problem,
     solve,
     stack_problems,
@@ -105,7 +107,9 @@ class PreparedCapture:
     """A capture's dots ready to fit: detections, crop windows and `FitProblem`s.
 
     All problems share one crop size, one substep count and one evaluation window, so they
-    share one compiled fit and can be stacked for `fit_batch`.
+    share one compiled fit and can be stacked for `fit_batch`. `problems` start from the
+    streak-end path, `alternatives` from its constant-depth variant (`_view_start`);
+    `problem_for` builds a dot's problem from any other start on the same crops.
     """
 
     targets: list[Target]
@@ -114,6 +118,25 @@ class PreparedCapture:
     skipped: list[dict]
     substeps: int
     alternatives: list[FitProblem] = dataclasses.field(default_factory=list)
+    capture: Capture | None = None
+    config: FitConfig | None = None
+    window: int | None = None
+
+    def problem_for(self, k: int, r0: np.ndarray, D0: np.ndarray) -> FitProblem:
+        """Dot k's problem (same crops, substeps and window) from the start (r0, D0)."""
+        cap = self.capture
+        return prepare_problem(
+            cap.rig,
+            (cap.left, cap.right),
+            self.windows[k],
+            DotTarget(cap.radius_mm, cap.polarity),
+            np.asarray(r0),
+            np.asarray(D0),
+            self.config,
+            levels=(0.0, float(2**cap.bit_depth - 1)),
+            substeps=self.substeps,
+            window=self.window,
+        )[0]
 
 
 def prepare_capture(
@@ -168,47 +191,35 @@ def prepare_capture(
         for _r0, D0 in inits
         for cam in capture.rig.cameras
     )
-    sat = float(2**capture.bit_depth - 1)
-    problems, alternatives, windows = [], [], []
-    for tg, (r0, D0) in zip(usable, inits, strict=True):
-        win = (_window(tg.crop_left, (w, h), shape), _window(tg.crop_right, (w, h), shape))
-
-        def problem(D0_, r0=r0, win=win):
-            return prepare_problem(
-                capture.rig,
-                (capture.left, capture.right),
-                win,
-                target,
-                r0,
-                D0_,
-                config,
-                levels=(0.0, sat),
-                substeps=S,
-                window=window,
-            )[0]
-
-        problems.append(problem(D0))
-        alternatives.append(problem(_constant_depth_start(capture, tg, D0)))
-        windows.append(win)
-    return PreparedCapture(usable, windows, problems, skipped, S, alternatives)
+    windows = [
+        (_window(tg.crop_left, (w, h), shape), _window(tg.crop_right, (w, h), shape))
+        for tg in usable
+    ]
+    prep = PreparedCapture(
+        usable, windows, [], skipped, S, [], capture=capture, config=config, window=window
+    )
+    for k, (tg, (r0, D0)) in enumerate(zip(usable, inits, strict=True)):
+        prep.problems.append(prep.problem_for(k, r0, D0))
+        prep.alternatives.append(prep.problem_for(k, r0, _view_start(capture, tg, D0, 0)))
+    return prep
 
 
-def _constant_depth_start(capture: Capture, tg: Target, D0: np.ndarray) -> np.ndarray:
-    """A second start: the initial path's image in the left camera, at one depth.
+def _view_start(capture: Capture, tg: Target, D: np.ndarray, camera: int) -> np.ndarray:
+    """A start from one view: the image of path D in `camera`, put at one depth (that of
+    the triangulated blob centres, along that camera's axis).
 
-    On short streaks the streak-end start is unreliable in depth: a tilted dot's ellipse
-    reads as ~5 px of motion, with different axes in the two views, so the two "ends"
-    triangulate at different depths (12 mm apart on a 3 px capture), and the images
-    hardly constrain that depth trend afterwards. This start keeps the lateral motion and
-    puts every moment at the depth of the triangulated blob centres.
+    On short or folded streaks the stereo start is unreliable in depth: a tilted dot's
+    ellipse reads as ~5 px of motion with different axes in the two views, so the two
+    "ends" triangulate at different depths (12 mm apart on a 3 px capture), and the
+    images hardly constrain that depth trend afterwards. A start that keeps one view's
+    image path and no depth trend leaves the fit only the depth to find.
     """
-    cam = capture.rig.left
+    cam = capture.rig.cameras[camera]
     Xc = np.asarray(capture.rig.triangulate(tg.left.centroid, tg.right.centroid))
     z = float(cam.depth(Xc))
-    _, dirs, _ = cam.pixel_rays(cam.project(D0))
-    dirs = np.asarray(dirs)
+    _, dirs, _ = cam.pixel_rays(cam.project(jnp.asarray(D)))
     # Rays from the camera centre, scaled to camera-frame depth z (their z component is 1).
-    return np.asarray(cam.center) + z * dirs
+    return np.asarray(cam.center) + z * np.asarray(dirs)
 
 
 def _better(a: FitResult, b: FitResult) -> FitResult:
@@ -221,9 +232,41 @@ def _better(a: FitResult, b: FitResult) -> FitResult:
 
     def pick(x, y):
         m = pick_a.reshape(pick_a.shape + (1,) * (x.ndim - pick_a.ndim))
-        return jax.numpy.where(m, x, y)
+        return jnp.where(m, x, y)
 
     return jax.tree.map(pick, a, b)
+
+
+def _multistart(prep: PreparedCapture, ks: list[int], run) -> list[FitResult]:
+    """Fit dots `ks` of a prepared capture from four starts each; keep the smallest BIC.
+
+    The starts: the streak-end path; its constant-depth variant; and, for each camera,
+    the path of a fit to that camera's crop alone (`fit.monocular`) put at constant depth
+    (`_view_start`). A straight stereo start can pair the moments of the two views wrongly
+    (the two images are each explained, but the depth trend is reversed or folded), a
+    local minimum that no small perturbation leaves; one view alone has no pairing to get
+    wrong, and its path is a start from which the stereo fit only has the depth to find.
+    `run` fits a list of problems (one by one, or as one batch) and returns their results.
+    """
+    rig = prep.capture.rig
+    first = [prep.problems[k] for k in ks]
+    best = [
+        _better(a, b)
+        for a, b in zip(run(first), run([prep.alternatives[k] for k in ks]), strict=True)
+    ]
+    for c in (0, 1):
+        mono = run([monocular(p, c, rig) for p in first])
+        starts = [
+            prep.problem_for(
+                k,
+                np.asarray(m.r),
+                _view_start(prep.capture, prep.targets[k], np.asarray(m.D), c),
+            )
+            for k, m in zip(ks, mono, strict=True)
+        ]
+        best = [_better(b, r) for b, r in zip(best, run(starts), strict=True)]
+    # Report the streak-end path as the initial path (the contract's initial_moments).
+    return [dataclasses.replace(b, r0=p.r0, D0=p.D0) for b, p in zip(best, first, strict=True)]
 
 
 def fit_capture(
@@ -236,11 +279,11 @@ def fit_capture(
 ) -> tuple[list[FittedTarget], list[dict]]:
     """Detect, match and fit every dot of a capture (`prepare_capture`, then the fits).
 
-    Each dot is fitted from two starts (the streak-end path, and its left image at the
-    depth of the triangulated blob centres) and the fit with the smaller BIC is kept.
-    Returns (fitted targets, skipped targets with reasons). `batch=True` fits all dots at
-    once with `fit.fit_batch` (vmapped, sharded over devices); otherwise one by one with a
-    progress bar. A fit that did not converge warns and keeps `converged=False`.
+    Each dot is fitted from four starts (see `_multistart`) and the fit with the smallest
+    BIC is kept. Returns (fitted targets, skipped targets with reasons). `batch=True` fits
+    all dots at once with `fit.fit_batch` (vmapped, sharded over devices); otherwise one
+    by one with a progress bar. A fit that did not converge warns and keeps
+    `converged=False`.
     """
     config = FitConfig() if config is None else config
     prep = prepare_capture(capture, config, moments=moments)
@@ -249,20 +292,26 @@ def fit_capture(
         return [], skipped
     fitted = []
     if batch:
+
+        def run(ps):
+            res = fit_batch(stack_problems(ps), config)
+            return [jax.tree.map(lambda x, k=k: x[k], res) for k in range(len(ps))]
+
         t0 = time.perf_counter()
-        res = fit_batch(stack_problems(problems), config)
-        res = _better(res, fit_batch(stack_problems(prep.alternatives), config))
+        res = _multistart(prep, list(range(len(problems))), run)
         jax.block_until_ready(res)
         dt = (time.perf_counter() - t0) / len(problems)
         for k, (tg, win) in enumerate(zip(usable, windows, strict=True)):
-            one = jax.tree.map(lambda x, k=k: x[k], res)
-            fitted.append(FittedTarget(k, tg, win, one, dt))
+            fitted.append(FittedTarget(k, tg, win, res[k], dt))
     else:
         bar = _Progress(len(problems), "fitting dots", progress)
-        starts = zip(usable, windows, problems, prep.alternatives, strict=True)
-        for k, (tg, win, prob, alt) in enumerate(starts):
+
+        def run(ps):
+            return [solve(p, config) for p in ps]
+
+        for k, (tg, win) in enumerate(zip(usable, windows, strict=True)):
             t0 = time.perf_counter()
-            res = _better(solve(prob, config), solve(alt, config))
+            (res,) = _multistart(prep, [k], run)
             jax.block_until_ready(res)
             dt = time.perf_counter() - t0
             fitted.append(FittedTarget(k, tg, win, res, dt))

@@ -30,6 +30,7 @@ from jaxblur.fit import (
     FitConfig,
     FitProblem,
     FitResult,
+    monocular,
     solve,
     stack_problems,
 )
@@ -90,7 +91,7 @@ _SHARDED_CHILD = textwrap.dedent(
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
-    """(truth, problems, true paths, sharded child) of one small canonical capture.
+    """(truth, problems, true paths, sharded child, rig) of one small canonical capture.
 
     The batch of all problems is handed at once to a child process with 2 forced host
     devices (`fit_batch`, sharded): it compiles and fits while this process does the
@@ -118,7 +119,8 @@ def scene(tmp_path_factory):
         text=True,
     )
     try:
-        yield truth, problems, [true_path(truth, c) for c in centroids], (child, tmp / "out.npz")
+        paths = [true_path(truth, c) for c in centroids]
+        yield truth, problems, paths, (child, tmp / "out.npz"), capture.rig
     finally:
         if child.poll() is None:
             child.kill()
@@ -128,14 +130,14 @@ def scene(tmp_path_factory):
 @pytest.fixture(scope="module")
 def fits(scene) -> list[FitResult]:
     """The default fit of every dot, one at a time (one compilation for all)."""
-    _, problems, _, _ = scene
+    _, problems, _, _, _ = scene
     assert jax.device_count() == 1
     return [jax.block_until_ready(solve(p)) for p in problems]
 
 
 # ------------------------------------------------------------------------------ accuracy
 def test_fit_recovers_the_synthetic_truth(scene, fits):
-    _, _, true_paths, _ = scene
+    _, _, true_paths, _, _ = scene
     for k, (res, Dt) in enumerate(zip(fits, true_paths, strict=True)):
         err = path_error(np.asarray(res.D), Dt)
         err0 = path_error(np.asarray(res.D0), Dt)
@@ -163,7 +165,7 @@ def test_uncertainty_is_consistent(fits):
 
 
 def test_jaxopt_agrees_with_optimistix(scene, fits):
-    _, problems, _, _ = scene
+    _, problems, _, _, _ = scene
     res = solve(problems[0], FitConfig(solver="jaxopt"))
     assert bool(res.converged)
     diff = float(np.max(np.abs(np.asarray(res.D) - np.asarray(fits[0].D))))
@@ -171,7 +173,7 @@ def test_jaxopt_agrees_with_optimistix(scene, fits):
 
 
 def test_non_convergence_is_reported(scene, fits):
-    _, problems, true_paths, _ = scene
+    _, problems, true_paths, _, _ = scene
     res = solve(problems[1], FitConfig(max_steps=2))
     assert not bool(res.converged)
     # Not a silent success either: it stopped far from where the full fit goes.
@@ -180,9 +182,32 @@ def test_non_convergence_is_reported(scene, fits):
     )
 
 
+def test_monocular_fit_finds_the_view_path(scene):
+    """One camera's crop alone fixes the dot's image path in that camera (the start that
+    `pipeline` builds from each view): the path projected into that camera matches the
+    truth's projection, the other crop has no weight, and the depth prior holds the
+    depth, which one view cannot see, near the start instead of letting it wander."""
+    _, problems, true_paths, _, rig = scene
+    prob, Dt = problems[0], true_paths[0]
+    for c, cam in enumerate(rig.cameras):
+        mono = monocular(prob, c, rig)
+        assert float(np.sum(np.asarray(mono.weight[1 - c]))) == 0.0
+        res = solve(mono)
+        uv = np.asarray(cam.project(res.D))
+        uv_true = np.asarray(cam.project(Dt))
+        uv_0 = np.asarray(cam.project(res.D0))
+        err = min(np.mean(np.linalg.norm(x - uv_true, axis=1)) for x in (uv, uv[::-1]))
+        err0 = min(np.mean(np.linalg.norm(x - uv_true, axis=1)) for x in (uv_0, uv_0[::-1]))
+        assert err < 0.1 and err < err0 / 5, (c, err, err0)
+        depth = np.asarray((res.D - mono.depth_origin) @ mono.depth_axis)
+        assert np.all(np.abs(depth - float(mono.depth_ref)) < 5.0), depth
+    with pytest.raises(ValueError, match="camera"):
+        monocular(prob, 2, rig)
+
+
 # ------------------------------------------------------------------------------ batches
 def test_stack_problems_refuses_mismatched_shapes(scene):
-    _, problems, _, _ = scene
+    _, problems, _, _, _ = scene
     # Another substep count: the sample matrix W has another shape.
     other = dataclasses.replace(problems[1], W=problems[1].W[:-1])
     with pytest.raises(ValueError, match="problem 1 differs"):
@@ -192,7 +217,7 @@ def test_stack_problems_refuses_mismatched_shapes(scene):
 def test_capture_problems_share_one_window_and_stack(scene):
     # The pipeline gives every dot the same static sizes, so they share one compiled fit
     # and stack for fit_batch; a problem with another window is refused by name.
-    _, problems, _, _ = scene
+    _, problems, _, _, _ = scene
     wins = {c.window for p in problems for c in p.crops}
     assert len(wins) == 1, wins
     stack_problems(problems)
