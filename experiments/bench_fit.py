@@ -5,8 +5,11 @@ known truth), its dots detected and their problems prepared as `pipeline.fit_cap
 (`jaxblur.detect`, `jaxblur.fit.prepare_problem`: one crop size, one substep count), every
 method started from the same initial path. Timed after compilation, side by side:
 
-- `fit.solve` with the default `FitConfig` (what `jaxblur fit` runs): the headline; and the
-  same `solve` with `FitConfig(solver="jaxopt")`;
+- what `jaxblur fit` runs for a dot: the default `FitConfig` fitted from four starts and the
+  smallest BIC kept (`pipeline._multistart`): the headline, fit_s_per_target;
+- `fit.solve` with the default `FitConfig` from the streak-end start alone (one of those
+  four; its steps are median_steps), and the same `solve` with
+  `FitConfig(solver="jaxopt")`;
 - one fixed least-squares problem (poly path of degree 3), solved by
   1. `fit.solve`, Jacobian through the renderer's block-structured custom_jvp and windowed
      evaluation (`render.mean_coverage`): "block";
@@ -21,10 +24,12 @@ method started from the same initial path. Timed after compilation, side by side
     python experiments/bench_fit.py            # 3 dots, 15 px of blur, 16 moments
     python experiments/bench_fit.py --quick    # 1 dot fitted, 6 px, 8 moments, scipy capped
 
-The last printed line is one JSON object: fit_s_per_target, compile_s, median_steps (of
-the default fit), vs_scipy and vs_generic (time ratios against "block"; with scipy capped,
-as in --quick, vs_scipy is a lower bound), vs_jaxopt (jaxopt / default time), per-method
-rows. Goals: ≤ 0.5 s a dot after compilation, compile ≤ 30 s, ≤ 25 steps, ≥ 20× scipy.
+The last printed line is one JSON object: fit_s_per_target (four starts), compile_s,
+median_steps (of one default fit), single_start_s_per_target, multistart_median_steps
+(summed over the four starts and the two monocular fits), vs_scipy and vs_generic (time
+ratios against "block"; with scipy capped, as in --quick, vs_scipy is a lower bound),
+vs_jaxopt (jaxopt / default time), per-method rows. Goals: ≤ 0.5 s a dot after
+compilation, compile ≤ 30 s, ≤ 25 steps, ≥ 20× scipy.
 """
 
 from __future__ import annotations
@@ -45,7 +50,7 @@ import jaxblur  # noqa: F401  (float64)
 from jaxblur.fit import FitConfig, FitProblem, initial_params, residuals, solve
 from jaxblur.io import load_capture
 from jaxblur.metrics import path_error
-from jaxblur.pipeline import prepare_capture
+from jaxblur.pipeline import _multistart, prepare_capture
 from jaxblur.rotation import euler_to_matrix
 from jaxblur.synth import synthesize
 
@@ -59,10 +64,10 @@ def canonical_problems(folder: Path, seed: int, blur: float, moments: int, n_tar
     built by `pipeline.prepare_capture` exactly as `jaxblur fit` builds them."""
     truth = synthesize(folder, seed=seed, blur_px=blur, moments=moments, n_targets=n_targets)
     cap = load_capture(folder)
-    out = {}
+    out, preps = {}, {}
     for name, cfg in (("default", FitConfig()), ("fixed", FIXED)):
         prep = prepare_capture(cap, cfg, moments=moments)
-        out[name] = prep.problems
+        out[name], preps[name] = prep.problems, prep
     c0 = prep.problems[0].crops[0]
     size = (c0.shape[1], c0.shape[0])
     # The true path of each detected dot: the synthetic dot nearest to its left centroid.
@@ -71,7 +76,7 @@ def canonical_problems(folder: Path, seed: int, blur: float, moments: int, n_tar
         d = [np.linalg.norm(np.asarray(s["left_px"]) - t.left.centroid) for s in truth["targets"]]
         k = int(np.argmin(d))
         true_paths.append(np.array([m["D_mm"] for m in truth["targets"][k]["moments"]]))
-    return true_paths, out, prep.substeps, size
+    return true_paths, out, prep.substeps, size, preps["default"]
 
 
 # ----------------------------------------------------------------------------- NumPy port
@@ -200,7 +205,7 @@ def main(argv: list[str] | None = None) -> dict:
         args.scipy_max_nfev = args.scipy_max_nfev or 3
 
     with tempfile.TemporaryDirectory() as tmp:
-        truths, probs, S, size = canonical_problems(
+        truths, probs, S, size, prep = canonical_problems(
             Path(tmp) / "cap", args.seed, args.blur, args.moments, args.targets
         )
     k = len(truths) if args.fit_dots is None else min(args.fit_dots, len(truths))
@@ -242,8 +247,26 @@ def main(argv: list[str] | None = None) -> dict:
             **extra,
         }
 
-    # The headline: fit.solve with the default config (what `jaxblur fit` runs); and jaxopt
-    # through the same `solve` (same config, same staging, same uncertainty step).
+    # The headline: what `jaxblur fit` runs for each dot, the default fit from four starts
+    # (`pipeline._multistart`, steps summed over the starts).
+    def pipeline_fit(k):
+        fits = []
+
+        def run(ps):
+            fits.extend(solve(p) for p in ps)
+            return fits[-len(ps) :]
+
+        (res,) = _multistart(prep, [k], run)
+        return dataclasses.replace(res, steps=sum(int(r.steps) for r in fits))
+
+    _, first = _timed(pipeline_fit, 0)
+    runs = [_timed(pipeline_fit, j) for j in range(k)]
+    record(
+        "fit_capture (4 starts)", runs, first - runs[0][1], lambda r: int(r.steps), lambda r: r.D
+    )
+
+    # One start: fit.solve with the default config; and jaxopt through the same `solve`
+    # (same config, same staging, same uncertainty step).
     for name, cfg in (
         ("solve (default)", FitConfig()),
         ("solve, jaxopt", FitConfig(solver="jaxopt")),
@@ -300,10 +323,13 @@ def main(argv: list[str] | None = None) -> dict:
         + ("" if rows["scipy trf, NumPy port"]["converged"] else " (capped: not converged)")
     )
     head, block = rows["solve (default)"], rows["LM, block custom_jvp"]["fit_s"]
+    multi = rows["fit_capture (4 starts)"]
     figures = {
-        "fit_s_per_target": head["fit_s"],
-        "compile_s": head["compile_s"],
+        "fit_s_per_target": multi["fit_s"],
+        "compile_s": multi["compile_s"],
         "median_steps": head["median_steps"],
+        "single_start_s_per_target": head["fit_s"],
+        "multistart_median_steps": multi["median_steps"],
         "vs_scipy": rows["scipy trf, NumPy port"]["fit_s"] / block,
         "vs_generic": rows["LM, generic jvp"]["fit_s"] / block,
         "vs_jaxopt": rows["solve, jaxopt"]["fit_s"] / head["fit_s"],
