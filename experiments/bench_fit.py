@@ -6,7 +6,7 @@ known truth), its dots detected and their problems prepared as `pipeline.fit_cap
 method started from the same initial path. Timed after compilation, side by side:
 
 - what `jaxblur fit` runs for a dot: the default `FitConfig` fitted from four starts and the
-  smallest BIC kept (`pipeline._multistart`): the headline, fit_s_per_target;
+  smallest AIC kept (`pipeline._multistart`): the headline, fit_s_per_target;
 - `fit.solve` with the default `FitConfig` from the streak-end start alone (one of those
   four; its steps are median_steps), and the same `solve` with
   `FitConfig(solver="jaxopt")`;

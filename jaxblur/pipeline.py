@@ -223,12 +223,10 @@ def _view_start(capture: Capture, tg: Target, D: np.ndarray, camera: int) -> np.
 
 
 def _better(a: FitResult, b: FitResult) -> FitResult:
-    """Of two fits of the same dot, the one with the smaller BIC (χ² + k ln n), elementwise;
-    within 2 of each other (no evidence either way), the second (`b`)."""
-    ln_n = np.log(1e4)  # the same pixels for both: only χ² and the kept degree differ
-    bic_a = a.chi2 + 3.0 * a.degree * ln_n
-    bic_b = b.chi2 + 3.0 * b.degree * ln_n
-    pick_a = bic_a < bic_b - 2.0
+    """Of two fits of the same dot, the one with the smaller AIC (χ² + 2k, see
+    `FitConfig.degree`), elementwise; within 2 of each other (no evidence either way),
+    the second (`b`)."""
+    pick_a = a.aic < b.aic - 2.0
 
     def pick(x, y):
         m = pick_a.reshape(pick_a.shape + (1,) * (x.ndim - pick_a.ndim))
@@ -237,8 +235,11 @@ def _better(a: FitResult, b: FitResult) -> FitResult:
     return jax.tree.map(pick, a, b)
 
 
-def _multistart(prep: PreparedCapture, ks: list[int], run) -> list[FitResult]:
-    """Fit dots `ks` of a prepared capture from four starts each; keep the smallest BIC.
+STARTS = (1, 2, 4)
+
+
+def _multistart(prep: PreparedCapture, ks: list[int], run, starts: int = 4) -> list[FitResult]:
+    """Fit dots `ks` of a prepared capture from `starts` starts each; keep the smallest AIC.
 
     The starts: the streak-end path; its constant-depth variant; and, for each camera,
     the path of a fit to that camera's crop alone (`fit.monocular`) put at constant depth
@@ -246,15 +247,18 @@ def _multistart(prep: PreparedCapture, ks: list[int], run) -> list[FitResult]:
     (the two images are each explained, but the depth trend is reversed or folded), a
     local minimum that no small perturbation leaves; one view alone has no pairing to get
     wrong, and its path is a start from which the stereo fit only has the depth to find.
+    `starts` = 1 keeps only the first, 2 the first two (faster, less robust).
     `run` fits a list of problems (one by one, or as one batch) and returns their results.
     """
+    if starts not in STARTS:
+        raise ValueError(f"`starts={starts!r}` must be one of {STARTS}")
     rig = prep.capture.rig
     first = [prep.problems[k] for k in ks]
-    best = [
-        _better(a, b)
-        for a, b in zip(run(first), run([prep.alternatives[k] for k in ks]), strict=True)
-    ]
-    for c in (0, 1):
+    best = run(first)
+    if starts >= 2:
+        alt = run([prep.alternatives[k] for k in ks])
+        best = [_better(a, b) for a, b in zip(best, alt, strict=True)]
+    for c in (0, 1) if starts == 4 else ():
         mono = run([monocular(p, c, rig) for p in first])
         starts = [
             prep.problem_for(
@@ -276,15 +280,18 @@ def fit_capture(
     moments: int | None = None,
     batch: bool = False,
     progress: bool = True,
+    starts: int = 4,
 ) -> tuple[list[FittedTarget], list[dict]]:
     """Detect, match and fit every dot of a capture (`prepare_capture`, then the fits).
 
-    Each dot is fitted from four starts (see `_multistart`) and the fit with the smallest
-    BIC is kept. Returns (fitted targets, skipped targets with reasons). `batch=True` fits
-    all dots at once with `fit.fit_batch` (vmapped, sharded over devices); otherwise one
-    by one with a progress bar. A fit that did not converge warns and keeps
-    `converged=False`.
+    Each dot is fitted from `starts` starts (4, 2 or 1; see `_multistart`) and the fit
+    with the smallest AIC is kept. Returns (fitted targets, skipped targets with
+    reasons). `batch=True` fits all dots at once with `fit.fit_batch` (vmapped, sharded
+    over devices); otherwise one by one with a progress bar. A fit that did not converge
+    warns and keeps `converged=False`.
     """
+    if starts not in STARTS:
+        raise ValueError(f"`fit_capture(starts={starts!r})` must be one of {STARTS}")
     config = FitConfig() if config is None else config
     prep = prepare_capture(capture, config, moments=moments)
     usable, windows, problems, skipped = prep.targets, prep.windows, prep.problems, prep.skipped
@@ -298,7 +305,7 @@ def fit_capture(
             return [jax.tree.map(lambda x, k=k: x[k], res) for k in range(len(ps))]
 
         t0 = time.perf_counter()
-        res = _multistart(prep, list(range(len(problems))), run)
+        res = _multistart(prep, list(range(len(problems))), run, starts)
         jax.block_until_ready(res)
         dt = (time.perf_counter() - t0) / len(problems)
         for k, (tg, win) in enumerate(zip(usable, windows, strict=True)):
@@ -311,7 +318,7 @@ def fit_capture(
 
         for k, (tg, win) in enumerate(zip(usable, windows, strict=True)):
             t0 = time.perf_counter()
-            (res,) = _multistart(prep, [k], run)
+            (res,) = _multistart(prep, [k], run, starts)
             jax.block_until_ready(res)
             dt = time.perf_counter() - t0
             fitted.append(FittedTarget(k, tg, win, res, dt))
@@ -388,6 +395,7 @@ def _fit_from_args(capture: Capture, args) -> tuple[list[FittedTarget], list[dic
         moments=args.moments,
         batch=args.batch,
         progress=not args.quiet,
+        starts=args.starts,
     )
 
 
@@ -397,6 +405,13 @@ def _add_common(p: argparse.ArgumentParser):
     p.add_argument("--solver", default="optimistix", choices=["optimistix", "jaxopt"])
     p.add_argument("--max-steps", type=int, default=100, help="LM step limit")
     p.add_argument("--batch", action="store_true", help="fit all dots at once (vmapped, sharded)")
+    p.add_argument(
+        "--starts",
+        type=int,
+        default=4,
+        choices=STARTS,
+        help="starts per dot: 4 (default, robust), 2 or 1 (faster; see README)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

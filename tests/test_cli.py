@@ -44,7 +44,9 @@ def test_fit_that_does_not_converge_is_not_passed_off(folder, tmp_path, capsys):
     out = tmp_path / "result.json"
     capsys.readouterr()
     with pytest.warns(UserWarning, match="did not converge") as record:
-        rc = cli.main(["fit", str(folder), "--out", str(out), "--max-steps", "2", "--quiet"])
+        rc = cli.main(
+            ["fit", str(folder), "--out", str(out), "--max-steps", "2", "--starts", "1", "--quiet"]
+        )
     assert rc == 1
     assert len([w for w in record if "did not converge" in str(w.message)]) == 2
     assert "(0 converged)" in capsys.readouterr().out

@@ -157,8 +157,10 @@ def hard(run, tmp_path_factory):
         {"target": {"kind": "dot", "radius_mm": 5.0, "polarity": "bright"}, "moments": MOMENTS},
     )
     capture = load_capture(folder)
+    # One start a dot (the four-start default is exercised by `run`): these tests are about
+    # what is masked and skipped, not which basin the fit finds.
     with pytest.warns(UserWarning, match="touches the image border: skipped"):
-        fitted, skipped = fit_capture(capture, progress=False)
+        fitted, skipped = fit_capture(capture, progress=False, starts=1)
     return truth, capture, fitted, skipped
 
 
@@ -204,6 +206,12 @@ def test_saturated_dots_are_still_fitted(hard):
         assert err <= CRLB_FACTOR * float(f.result.crlb_mm), (err, float(f.result.crlb_mm))
         # The clipped core carries no information, so the bound is looser than unclipped.
         assert float(f.result.residual_rms) <= 1.3 * float(f.result.noise_sigma)
+
+
+def test_starts_must_be_one_two_or_four(run):
+    _, _, capture, _, _, _ = run
+    with pytest.raises(ValueError, match="starts=3"):
+        fit_capture(capture, progress=False, starts=3)
 
 
 def test_no_dot_found_names_the_image(run, tmp_path):
