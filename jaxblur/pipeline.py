@@ -260,7 +260,7 @@ def _multistart(prep: PreparedCapture, ks: list[int], run, starts: int = 4) -> l
         best = [_better(a, b) for a, b in zip(best, alt, strict=True)]
     for c in (0, 1) if starts == 4 else ():
         mono = run([monocular(p, c, rig) for p in first])
-        starts = [
+        from_view = [
             prep.problem_for(
                 k,
                 np.asarray(m.r),
@@ -268,7 +268,7 @@ def _multistart(prep: PreparedCapture, ks: list[int], run, starts: int = 4) -> l
             )
             for k, m in zip(ks, mono, strict=True)
         ]
-        best = [_better(b, r) for b, r in zip(best, run(starts), strict=True)]
+        best = [_better(b, r) for b, r in zip(best, run(from_view), strict=True)]
     # Report the streak-end path as the initial path (the contract's initial_moments).
     return [dataclasses.replace(b, r0=p.r0, D0=p.D0) for b, p in zip(best, first, strict=True)]
 
