@@ -222,3 +222,18 @@ def test_no_dot_found_names_the_image(run, tmp_path):
     cv2.imwrite(str(folder / "left.png"), blank.astype(np.uint8))
     with pytest.raises(DetectionError, match=r"no bright dot found in .*left\.png"):
         fit_capture(load_capture(folder), progress=False)
+
+
+def test_four_starts_find_the_basin_a_straight_start_misses(tmp_path):
+    """A 3 px streak of a tilted dot (seed 4): the streak-end start alone ends in a wrong
+    minimum (measured: 0.61 mm off, residual RMS 3.08 against σ = 2, yet "converged"); the
+    monocular-view starts find the right one (0.053 mm, 1.06× the Cramér–Rao prediction,
+    RMS 2.01). Held: within 2× the bound and residuals at the noise level."""
+    truth = synth.synthesize(tmp_path / "cap", seed=4, blur_px=3.0, n_targets=1)
+    capture = load_capture(tmp_path / "cap")
+    fitted, _ = fit_capture(capture, progress=False)
+    (f,) = fitted
+    err = path_error(np.asarray(f.result.D), _true_paths(truth)[0])
+    assert bool(f.result.converged)
+    assert err <= 2.0 * float(f.result.crlb_mm), (err, float(f.result.crlb_mm))
+    assert float(f.result.residual_rms) <= 1.1 * float(f.result.noise_sigma)
