@@ -35,7 +35,7 @@ of D⁻¹A is n), so again ω ∉ (0, 2) cannot converge; inside it convergence 
 Kaczmarz, each row projection is a contraction only for ω ∈ (0, 2).
 """
 
-import abc
+import dataclasses
 from collections.abc import Callable
 from typing import Any, Literal
 
@@ -981,10 +981,19 @@ class AbstractRelaxation(lx.AbstractLinearSolver):
     """
 
     _square: eqx.AbstractClassVar[bool]
+    # The kernel function: it takes every field of the solver as a keyword of its own name.
+    _kernel: eqx.AbstractClassVar[Callable[..., RelaxSolution]]
 
-    @abc.abstractmethod
+    def __check_init__(self):
+        name = type(self).__name__
+        if hasattr(self, "omega"):
+            _check_omega(name, self.omega)
+        _check_steps(name, self.max_steps, self.rtol, self.atol, getattr(self, "sweep", None))
+
     def _solve(self, matrix: Array, vector: Array, x0: Array | None) -> RelaxSolution:
-        """Run the kernel on a flat system."""
+        """Run the kernel on a flat system, with the solver's fields as its keywords."""
+        settings = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return self._kernel(matrix, vector, x0=x0, **settings)
 
     def init(self, operator: lx.AbstractLinearOperator, options: dict[str, Any]):
         del options
@@ -1029,21 +1038,7 @@ class Jacobi(AbstractRelaxation):
     rtol: float = 0.0
     atol: float = 0.0
     _square = True
-
-    def __check_init__(self):
-        _check_omega("Jacobi", self.omega)
-        _check_steps("Jacobi", self.max_steps, self.rtol, self.atol)
-
-    def _solve(self, matrix, vector, x0):
-        return jacobi(
-            matrix,
-            vector,
-            omega=self.omega,
-            x0=x0,
-            max_steps=self.max_steps,
-            rtol=self.rtol,
-            atol=self.atol,
-        )
+    _kernel = staticmethod(jacobi)
 
 
 class SOR(AbstractRelaxation):
@@ -1055,22 +1050,7 @@ class SOR(AbstractRelaxation):
     atol: float = 0.0
     sweep: Sweep = eqx.field(static=True, default="forward")
     _square = True
-
-    def __check_init__(self):
-        _check_omega("SOR", self.omega)
-        _check_steps("SOR", self.max_steps, self.rtol, self.atol, self.sweep)
-
-    def _solve(self, matrix, vector, x0):
-        return sor(
-            matrix,
-            vector,
-            omega=self.omega,
-            x0=x0,
-            max_steps=self.max_steps,
-            rtol=self.rtol,
-            atol=self.atol,
-            sweep=self.sweep,
-        )
+    _kernel = staticmethod(sor)
 
 
 class GaussSeidel(AbstractRelaxation):
@@ -1081,20 +1061,7 @@ class GaussSeidel(AbstractRelaxation):
     atol: float = 0.0
     sweep: Sweep = eqx.field(static=True, default="forward")
     _square = True
-
-    def __check_init__(self):
-        _check_steps("GaussSeidel", self.max_steps, self.rtol, self.atol, self.sweep)
-
-    def _solve(self, matrix, vector, x0):
-        return gauss_seidel(
-            matrix,
-            vector,
-            x0=x0,
-            max_steps=self.max_steps,
-            rtol=self.rtol,
-            atol=self.atol,
-            sweep=self.sweep,
-        )
+    _kernel = staticmethod(gauss_seidel)
 
 
 class SSOR(AbstractRelaxation):
@@ -1105,21 +1072,7 @@ class SSOR(AbstractRelaxation):
     rtol: float = 0.0
     atol: float = 0.0
     _square = True
-
-    def __check_init__(self):
-        _check_omega("SSOR", self.omega)
-        _check_steps("SSOR", self.max_steps, self.rtol, self.atol)
-
-    def _solve(self, matrix, vector, x0):
-        return ssor(
-            matrix,
-            vector,
-            omega=self.omega,
-            x0=x0,
-            max_steps=self.max_steps,
-            rtol=self.rtol,
-            atol=self.atol,
-        )
+    _kernel = staticmethod(ssor)
 
 
 class SIRT(AbstractRelaxation):
@@ -1130,21 +1083,7 @@ class SIRT(AbstractRelaxation):
     rtol: float = 0.0
     atol: float = 0.0
     _square = False
-
-    def __check_init__(self):
-        _check_omega("SIRT", self.omega)
-        _check_steps("SIRT", self.max_steps, self.rtol, self.atol)
-
-    def _solve(self, matrix, vector, x0):
-        return sirt(
-            matrix,
-            vector,
-            omega=self.omega,
-            x0=x0,
-            max_steps=self.max_steps,
-            rtol=self.rtol,
-            atol=self.atol,
-        )
+    _kernel = staticmethod(sirt)
 
 
 class Kaczmarz(AbstractRelaxation):
@@ -1156,19 +1095,4 @@ class Kaczmarz(AbstractRelaxation):
     atol: float = 0.0
     sweep: Sweep = eqx.field(static=True, default="forward")
     _square = False
-
-    def __check_init__(self):
-        _check_omega("Kaczmarz", self.omega)
-        _check_steps("Kaczmarz", self.max_steps, self.rtol, self.atol, self.sweep)
-
-    def _solve(self, matrix, vector, x0):
-        return kaczmarz(
-            matrix,
-            vector,
-            omega=self.omega,
-            x0=x0,
-            max_steps=self.max_steps,
-            rtol=self.rtol,
-            atol=self.atol,
-            sweep=self.sweep,
-        )
+    _kernel = staticmethod(kaczmarz)
