@@ -363,30 +363,36 @@ def _pose_frame(origin, r, D):
     return Rm, o
 
 
-def _intersect(planes, ok, Rm, o):
-    """Component form of `intersect_plane`: (px, py, pux, puy, pvx, pvy, valid)."""
+def _intersect_parts(planes, ok, Rm, o):
+    """The ray–plane intersection in the target frame, in the pieces the Jacobian reuses.
+
+    Returns e = Rᵀ d (3 components), k = 1/e_z, the ray parameter s (0 on invalid rays),
+    valid, and μ_u, μ_v (2 components each) with p = o + s e and p_u = s μ_u, p_v = s μ_v.
+    """
 
     def rt(x, y, z, j):  # (Rᵀ v)_j
         return Rm[0, j] * x + Rm[1, j] * y + Rm[2, j] * z
 
     dx, dy, dz, ux, uy, uz, vx, vy, vz = planes
-    ex, ey, ez = (rt(dx, dy, dz, j) for j in range(3))
-    good = jnp.abs(ez) > 1e-9
-    k = 1.0 / jnp.where(good, ez, 1.0)
+    e0, e1, e2 = (rt(dx, dy, dz, j) for j in range(3))
+    good = jnp.abs(e2) > 1e-9
+    k = 1.0 / jnp.where(good, e2, 1.0)
     s = -o[2] * k
     valid = good & (s > 0) & ok
     # Invalid rays keep finite placeholder values (s = 0), so gradients stay finite.
     s = jnp.where(valid, s, 0.0)
-    px = o[0] + s * ex
-    py = o[1] + s * ey
     # p(d) = o − o_z d / d_z  ⇒  dp = s (dd − d · dd_z / d_z), for dd = ∂d/∂u and ∂d/∂v.
     wu = rt(ux, uy, uz, 2) * k
     wv = rt(vx, vy, vz, 2) * k
-    pux = s * (rt(ux, uy, uz, 0) - ex * wu)
-    puy = s * (rt(ux, uy, uz, 1) - ey * wu)
-    pvx = s * (rt(vx, vy, vz, 0) - ex * wv)
-    pvy = s * (rt(vx, vy, vz, 1) - ey * wv)
-    return px, py, pux, puy, pvx, pvy, valid
+    mu = (rt(ux, uy, uz, 0) - e0 * wu, rt(ux, uy, uz, 1) - e1 * wu)
+    mv = (rt(vx, vy, vz, 0) - e0 * wv, rt(vx, vy, vz, 1) - e1 * wv)
+    return (e0, e1, e2), k, s, valid, mu, mv
+
+
+def _intersect(planes, ok, Rm, o):
+    """Component form of `intersect_plane`: (px, py, pux, puy, pvx, pvy, valid)."""
+    (e0, e1, _), _, s, valid, (mux, muy), (mvx, mvy) = _intersect_parts(planes, ok, Rm, o)
+    return o[0] + s * e0, o[1] + s * e1, s * mux, s * muy, s * mvx, s * mvy, valid
 
 
 def _trapezoid_parts(x, a, b):
@@ -467,23 +473,7 @@ def _coverage_kernel_jac(planes, ok, origin, radius, r, D):
     leaves a circle unchanged, exactly), mapped to (r, D) by the per-sample T.
     """
     Rm, o, T = _pose_natural(origin, r, D)
-
-    def rt(x, y, z, j):  # (Rᵀ v)_j
-        return Rm[0, j] * x + Rm[1, j] * y + Rm[2, j] * z
-
-    dx, dy, dz, ux, uy, uz, vx, vy, vz = planes
-    e0, e1, e2 = (rt(dx, dy, dz, j) for j in range(3))
-    good = jnp.abs(e2) > 1e-9
-    k = 1.0 / jnp.where(good, e2, 1.0)
-    s = -o[2] * k
-    valid = good & (s > 0) & ok
-    s = jnp.where(valid, s, 0.0)
-    wu = rt(ux, uy, uz, 2) * k
-    wv = rt(vx, vy, vz, 2) * k
-    mux = rt(ux, uy, uz, 0) - e0 * wu  # p_u = s · mu
-    muy = rt(ux, uy, uz, 1) - e1 * wu
-    mvx = rt(vx, vy, vz, 0) - e0 * wv
-    mvy = rt(vx, vy, vz, 1) - e1 * wv
+    (e0, e1, e2), k, s, valid, (mux, muy), (mvx, mvy) = _intersect_parts(planes, ok, Rm, o)
     px = o[0] + s * e0
     py = o[1] + s * e1
     pux, puy, pvx, pvy = s * mux, s * muy, s * mvx, s * mvy
