@@ -300,6 +300,9 @@ def sirt_deblur(
     dtype = jnp.result_type(op.wgt.dtype, float)
     if x0 is None:
         x0 = jnp.zeros(op.in_shape, dtype)
+    stop = dict(
+        max_steps=max_steps, rtol=rtol, atol=atol, record_residuals=record_residuals, throw=throw
+    )
     if jnp.ndim(omega) == 1:
         # Flat texels and pixels: with a (texels, F) carry rather than (rows, cols, F), XLA's
         # CPU backend fuses each sweep's gathers into one loop (measured 4× faster).
@@ -318,11 +321,7 @@ def sirt_deblur(
             x0=jnp.ravel(jnp.asarray(x0)),
             col_sq_norms=flat.col_sq,
             RT=flat.transpose,
-            max_steps=max_steps,
-            rtol=rtol,
-            atol=atol,
-            record_residuals=record_residuals,
-            throw=throw,
+            **stop,
         )
         return dataclasses.replace(sol, value=sol.value.reshape((-1,) + op.in_shape))
     return relax.sirt(
@@ -332,9 +331,5 @@ def sirt_deblur(
         x0=x0,
         col_sq_norms=op.col_sq,
         RT=op.transpose,
-        max_steps=max_steps,
-        rtol=rtol,
-        atol=atol,
-        record_residuals=record_residuals,
-        throw=throw,
+        **stop,
     )
