@@ -207,6 +207,9 @@ def moment_step_px(rig: StereoRig, D: np.ndarray) -> float:
     return step
 
 
+_coverage_jit = eqx.filter_jit(mean_coverage)
+
+
 def prepare_problem(
     rig: StereoRig,
     images: tuple[np.ndarray, np.ndarray],
@@ -274,7 +277,10 @@ def prepare_problem(
     # Contrast from the flux: Σ(I − b) = a · Σ coverage at the initial path.
     phot0 = []
     for crop, o, b0 in zip(crops, obs, phot, strict=True):
-        cov = mean_coverage(crop, target, W @ r_init, W @ D_init)
+        # Jitted, with the crop's static offsets zeroed so that one compilation serves
+        # every dot of a capture (unused here: the rays are computed): run eagerly this
+        # took ~0.4 s a crop, most of the cost of building a problem.
+        cov = _coverage_jit(dataclasses.replace(crop, u0=0, v0=0), target, W @ r_init, W @ D_init)
         flux = float(jnp.sum(o - b0))
         area = float(jnp.sum(cov))
         sign = 1.0 if target.polarity == "bright" else -1.0
