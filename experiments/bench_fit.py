@@ -5,8 +5,9 @@ known truth), its dots detected and their problems prepared as `pipeline.fit_cap
 (`jaxblur.detect`, `jaxblur.fit.prepare_problem`: one crop size, one substep count), every
 method started from the same initial path. Timed after compilation, side by side:
 
-- what `jaxblur fit` runs for a dot: the default `FitConfig` fitted from four starts and the
-  smallest AIC kept (`pipeline._multistart`): the headline, fit_s_per_target;
+- what `jaxblur fit` runs for a dot: the four starts racing at degree 2 (two of them from
+  monocular fits), the winner's higher degrees and the arc (`pipeline._multistart`): the
+  headline, fit_s_per_target;
 - `fit.solve` with the default `FitConfig` from the streak-end start alone (one of those
   four; its steps are median_steps), and the same `solve` with
   `FitConfig(solver="jaxopt")`;
@@ -26,10 +27,10 @@ method started from the same initial path. Timed after compilation, side by side
 
 The last printed line is one JSON object: fit_s_per_target (four starts), compile_s,
 median_steps (of one default fit), single_start_s_per_target, multistart_median_steps
-(summed over the four starts and the two monocular fits), vs_scipy and vs_generic (time
-ratios against "block"; with scipy capped, as in --quick, vs_scipy is a lower bound),
-vs_jaxopt (jaxopt / default time), per-method rows. Goals: ≤ 0.5 s a dot after
-compilation, compile ≤ 30 s, ≤ 25 steps, ≥ 20× scipy.
+(summed over every fit a dot gets: the race, the monocular fits, the winner's stages),
+vs_scipy and vs_generic (time ratios against "block"; with scipy capped, as in --quick,
+vs_scipy is a lower bound), vs_jaxopt (jaxopt / default time), per-method rows. Goals:
+≤ 0.5 s a dot after compilation, compile ≤ 30 s, ≤ 25 steps, ≥ 20× scipy.
 """
 
 from __future__ import annotations
@@ -92,7 +93,12 @@ class NumpyModel:
         a = lambda x: np.asarray(x, dtype=float)  # noqa: E731
         self.K, self.Kr = p.cD0.shape[0], p.cr0.shape[0]
         self.BD, self.Br, self.rz = a(p.path.basis_D), a(p.path.basis_r), a(p.path.rz)
-        self.W, self.scale_D, self.sigma = a(p.W), float(p.scale_D), a(p.sigma)
+        self.BDs, self.Brs, self.rzs = (
+            a(p.path.sub_basis_D),
+            a(p.path.sub_basis_r),
+            a(p.path.sub_rz),
+        )
+        self.scale_D, self.sigma = float(p.scale_D), a(p.sigma)
         self.radius = float(p.target.radius_mm)
         self.obs = [a(o) for o in p.observed]
         self.n_pixels = sum(o.size for o in self.obs)
@@ -163,17 +169,18 @@ class NumpyModel:
         cov = np.where(valid & ok_g, cov, 0.0)
         return cov.mean(axis=(0, 1))
 
-    def poses(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def poses(self, z: np.ndarray, sub: bool = False):
+        """(r, D, photometry) at the moments, or with `sub` at the sub-sample times (the
+        path evaluated there, as `PathModel.sub_poses` does)."""
         K, Kr = self.K, self.Kr
         cD = z[: 3 * K].reshape(K, 3) * self.scale_D
         cr = z[3 * K : 3 * K + 2 * Kr].reshape(Kr, 2) * _SCALE_R
         ph = z[3 * K + 2 * Kr :].reshape(2, 2) * self.sigma[:, None] * np.array([1.0, 10.0])
-        r = np.concatenate([self.Br @ cr, self.rz[:, None]], axis=1)
-        return r, self.BD @ cD, ph
+        BD, Br, rz = (self.BDs, self.Brs, self.rzs) if sub else (self.BD, self.Br, self.rz)
+        return np.concatenate([Br @ cr, rz[:, None]], axis=1), BD @ cD, ph
 
     def residuals(self, z: np.ndarray) -> np.ndarray:
-        r, D, ph = self.poses(z)
-        r_sub, D_sub = self.W @ r, self.W @ D
+        r_sub, D_sub, ph = self.poses(z, sub=True)
         out = []
         for c in range(2):
             model = ph[c, 0] + ph[c, 1] * self.coverage(c, r_sub, D_sub)
@@ -250,14 +257,21 @@ def main(argv: list[str] | None = None) -> dict:
     # The headline: what `jaxblur fit` runs for each dot, the default fit from four starts
     # (`pipeline._multistart`, steps summed over the starts).
     def pipeline_fit(k):
-        fits = []
+        steps = []
 
-        def run(ps):
-            fits.extend(solve(p) for p in ps)
-            return fits[-len(ps) :]
+        def run(ps, degrees=None, best=None, arc=None):
+            best = [None] * len(ps) if best is None else best
+            out = [
+                solve(p, degrees=degrees, best=b, arc=arc) for p, b in zip(ps, best, strict=True)
+            ]
+            # A continued fit's steps include those of the fit it continued.
+            steps.extend(
+                int(r.steps) - int(b.steps if b else 0) for r, b in zip(out, best, strict=True)
+            )
+            return out
 
         (res,) = _multistart(prep, [k], run)
-        return dataclasses.replace(res, steps=sum(int(r.steps) for r in fits))
+        return dataclasses.replace(res, steps=sum(steps))
 
     _, first = _timed(pipeline_fit, 0)
     runs = [_timed(pipeline_fit, j) for j in range(k)]

@@ -287,7 +287,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--blur", type=float, nargs="+", default=None, help="blur levels (px)")
     p.add_argument("--seeds", type=int, default=None, help="dots (seeds) per level")
-    p.add_argument("--path", default="poly", choices=["poly", "spline", "free"])
+    p.add_argument("--path", default="poly", choices=["poly", "spline", "free", "arc"])
     p.add_argument("--no-pmp", action="store_true", help="skip the PMP comparison")
     p.add_argument("--quick", action="store_true", help="2 levels (10, 30 px), 1 seed each")
     p.add_argument("--out", type=Path, default=None, help="write table1.{csv,md,png} here")

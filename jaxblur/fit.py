@@ -2,9 +2,10 @@
 
 The least-squares problem: for each camera c and pixel p of its crop,
     e_cp = w_cp · (I_cp − b_c − a_c · Cov_cp(r, D)),
-where Cov is the mean coverage of eq. 19 (rendered by `render.mean_coverage` with the
-exposure integrated between moments), (r, D) the per-moment poses produced by a linear
-`path.PathModel` from its coefficients, (b_c, a_c) per-camera background and contrast
+where Cov is the mean coverage of eq. 19 (rendered by `render.mean_coverage` over the
+exposure's sub-samples, at which `path.PathModel.sub_poses` evaluates the path itself),
+(r, D) the per-moment poses produced by a `path.PathModel` from its coefficients
+(polynomial by default, or the elliptic arc), (b_c, a_c) per-camera background and contrast
 (nuisance parameters), and w_cp = 1/σ_c (0 for saturated or masked pixels), σ_c the read
 noise estimated from the crop's border. The "free" path adds a smoothness prior on second
 differences of the moments.
@@ -17,15 +18,17 @@ block-structured `custom_jvp`: one vmapped 6-tangent Jacobian per sub-sample pos
 of one render per parameter.
 
 Uncertainty: the Fisher information F = JᵀJ of the whitened residuals at the solution; its
-inverse is the Cramér–Rao bound on the parameters, propagated exactly (the path is linear)
-to per-moment covariances of D_i. `FitResult.crlb_mm` is the mean path error that bound
-predicts (E‖e_i‖ for e ~ N(0, Σ), averaged over moments, by a fixed-seed Monte Carlo).
+inverse is the Cramér–Rao bound on the parameters, propagated (exactly for the linear path
+models, to first order for the arc) to per-moment covariances of D_i. `FitResult.crlb_mm`
+is the mean path error that bound predicts (E‖e_i‖ for e ~ N(0, Σ), averaged over moments,
+by a fixed-seed Monte Carlo).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import warnings
+from collections.abc import Sequence
 from typing import Literal
 
 import equinox as eqx
@@ -37,13 +40,12 @@ import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
 from .camera import StereoRig
-from .path import PathModel, make_path_model
+from .path import ARC_ROWS, PathModel, make_path_model
 from .render import (
     Crop,
     DotTarget,
     make_crop,
     mean_coverage,
-    sample_matrix,
     substeps_for,
     window_for,
 )
@@ -68,16 +70,23 @@ __all__ = [
 class FitConfig(eqx.Module):
     """Static settings of a fit (all hashable: they select what is compiled).
 
-    path: "poly" (default), "spline" or "free" (see `jaxblur.path`).
+    path: "poly" (default), "spline", "free" or "arc" (see `jaxblur.path`).
     degree: the position polynomial's degree, or "auto" (default): fit the degrees in
-        `degrees` in turn, each warm-started from the last, and keep the one with the
-        smallest Akaike information criterion χ² + 2k (`FitResult.aic`). Low degrees first
+        `degrees` in turn, each warm-started from the last, until one does not lower the
+        Akaike information criterion χ² + 2k (`FitResult.aic`), and keep the one with the
+        smallest (see `_staged`). Low degrees first
         also steer LM around the local minima that a curved streak has for a straight
         start. Akaike, not Bayes (χ² + k·ln n): the aim is the path's accuracy, not the
         "true" degree, and ln n over thousands of background pixels that carry no
         information on the path over-penalises; on Table 1's 30 captures BIC kept degree 2
         too often (biased arcs): mean path error 0.063 mm against 0.051 mm with AIC.
     degrees: the candidate degrees for degree="auto".
+    arc: with path="poly" and degree="auto", after the degrees also fit the elliptic arc
+        (`jaxblur.path`, "arc"), started from the best polynomial's path, and keep it
+        unless the polynomial's AIC is lower by more than `ARC_AIC_MARGIN` (10: clear
+        evidence against the arc; needs a largest degree ≥ 4, room for the arc's layout).
+        A helix or a rotation needs degree 5–6 as a polynomial and only 13 parameters as
+        an arc, so the arc is both unbiased and more precise on such paths.
     tilt_degree / knots: the tilt polynomial's degree; the spline's interior knots.
     smoothness_mm: for path="free", the scale (mm) of the prior on the second
         difference of D between moments (residual Δ²D / smoothness_mm); 0.05 mm is
@@ -94,6 +103,7 @@ class FitConfig(eqx.Module):
     path: str = eqx.field(static=True, default="poly")
     degree: int | str = eqx.field(static=True, default="auto")
     degrees: tuple[int, ...] = eqx.field(static=True, default=(2, 4, 6))
+    arc: bool = eqx.field(static=True, default=True)
     tilt_degree: int = eqx.field(static=True, default=1)
     knots: int = eqx.field(static=True, default=2)
     smoothness_mm: float = eqx.field(static=True, default=0.05)
@@ -113,8 +123,10 @@ class FitConfig(eqx.Module):
             raise ValueError(
                 f"`FitConfig(solver={self.solver!r})` must be 'optimistix' or 'jaxopt'"
             )
-        if self.path not in ("poly", "spline", "free"):
-            raise ValueError(f"`FitConfig(path={self.path!r})` must be 'poly', 'spline' or 'free'")
+        if self.path not in ("poly", "spline", "free", "arc"):
+            raise ValueError(
+                f"`FitConfig(path={self.path!r})` must be 'poly', 'spline', 'free' or 'arc'"
+            )
         if self.degree != "auto" and not (isinstance(self.degree, int) and self.degree >= 0):
             raise ValueError(f"`FitConfig(degree={self.degree!r})` must be 'auto' or an int ≥ 0")
         if self.degree == "auto" and (not self.degrees or min(self.degrees) < 0):
@@ -136,7 +148,6 @@ class FitProblem(eqx.Module):
     sigma: Float[Array, "2"]
     target: DotTarget
     path: PathModel
-    W: Float[Array, "M N"]
     cD0: Float[Array, "K 3"]
     cr0: Float[Array, "Kr 2"]
     phot0: Float[Array, "2 2"]
@@ -158,6 +169,8 @@ class FitResult(eqx.Module):
 
     r: Float[Array, "N 3"]
     D: Float[Array, "N 3"]
+    r_sub: Float[Array, "M 3"]  # the fitted path at the exposure's sub-sample times
+    D_sub: Float[Array, "M 3"]
     D_cov: Float[Array, "N 3 3"]
     D_sd: Float[Array, "N 3"]
     crlb_mm: Float[Array, ""]
@@ -170,7 +183,7 @@ class FitResult(eqx.Module):
     D0: Float[Array, "N 3"]
     params: Float[Array, "P"]
     chi2: Float[Array, ""]
-    degree: Int[Array, ""]
+    degree: Int[Array, ""]  # the polynomial's degree; −1 for the arc
     aic: Float[Array, ""]
 
 
@@ -238,14 +251,6 @@ def prepare_problem(
     n = r0.shape[0]
     if r0.shape != (n, 3) or D0.shape != (n, 3):
         raise ValueError(f"initial path `r0` {r0.shape} and `D0` {D0.shape} must both be (N, 3)")
-    path = make_path_model(
-        config.path,
-        n,
-        degree=config.max_degree,
-        tilt_degree=config.tilt_degree,
-        knots=config.knots,
-        rz=r0[:, 2],
-    )
     crops, obs, wts, sig, phot = [], [], [], [], []
     for cam, img, (u0, v0, w, h) in zip(rig.cameras, images, windows, strict=True):
         img = np.asarray(img, dtype=float)
@@ -271,16 +276,25 @@ def prepare_problem(
         phot.append(b0)
     # Sub-samples: enough that the dot moves ≤ 0.5 px between them on the initial path.
     S = substeps or config.substeps or substeps_for(moment_step_px(rig, D0))
-    W = jnp.asarray(sample_matrix(n, S))
+    path = make_path_model(
+        config.path,
+        n,
+        degree=config.max_degree,
+        tilt_degree=config.tilt_degree,
+        knots=config.knots,
+        rz=r0[:, 2],
+        substeps=S,
+    )
     cD0, cr0 = path.fit_coefficients(jnp.asarray(r0), jnp.asarray(D0))
     r_init, D_init = path.poses(cD0, cr0)
+    r_sub, D_sub = path.sub_poses(cD0, cr0)
     # Contrast from the flux: Σ(I − b) = a · Σ coverage at the initial path.
     phot0 = []
     for crop, o, b0 in zip(crops, obs, phot, strict=True):
         # Jitted, with the crop's static offsets zeroed so that one compilation serves
         # every dot of a capture (unused here: the rays are computed): run eagerly this
         # took ~0.4 s a crop, most of the cost of building a problem.
-        cov = _coverage_jit(dataclasses.replace(crop, u0=0, v0=0), target, W @ r_init, W @ D_init)
+        cov = _coverage_jit(dataclasses.replace(crop, u0=0, v0=0), target, r_sub, D_sub)
         flux = float(jnp.sum(o - b0))
         area = float(jnp.sum(cov))
         sign = 1.0 if target.polarity == "bright" else -1.0
@@ -298,7 +312,6 @@ def prepare_problem(
         sigma=jnp.asarray(sig),
         target=target,
         path=path,
-        W=W,
         cD0=cD0,
         cr0=cr0,
         phot0=jnp.asarray(phot0),
@@ -306,7 +319,7 @@ def prepare_problem(
         r0=jnp.asarray(r_init),
         D0=jnp.asarray(D_init),
         smooth_weight=jnp.asarray(1.0 / config.smoothness_mm if config.path == "free" else 0.0),
-        pin=jnp.zeros(3 * cD0.shape[0] + 2 * cr0.shape[0] + 4),
+        pin=_layout_pins(path, cD0.shape[0], cr0.shape[0]),
         depth_axis=jnp.asarray(rig.left.R)[2],
         depth_origin=jnp.asarray(rig.left.center),
         depth_ref=jnp.asarray(z),
@@ -346,6 +359,17 @@ def monocular(
 
 # ----------------------------------------------------------------------------- residuals
 _SCALE_R = 0.1  # rad per scaled unit
+# The arc is kept unless a polynomial's AIC is lower by more than this: Burnham & Anderson
+# (Model Selection and Multimodel Inference, 2002, §2.6) read an AIC difference > 10 as
+# "essentially no support" for the worse model, 4–7 as "considerably less". The arc is the
+# physical model of the rotating and vibrating parts this tool is for (the canonical
+# scenario's helices exactly), so it yields only to clear evidence. Measured on Table 1's
+# captures: with a margin of 2, AIC kept a polynomial on 3 of 10 dots at 3 and 10 px whose
+# errors were 1.5–3× the arc's (10 px seed 3: degree 2, 0.065 mm, arc 0.022 mm, AIC 3.9
+# apart), because the image hardly tells those paths apart; on a path that is not an arc,
+# a 10 px streak gives AIC differences in the hundreds.
+ARC_AIC_MARGIN = 10.0
+_PIN = 1e4  # whitened residual per scaled unit: holds a pinned coefficient to ~1e-4 px
 
 
 def _unpack(z, problem: FitProblem):
@@ -374,7 +398,7 @@ def residuals(
     both crops' pixels, then the smoothness prior, then the pins of inactive coefficients."""
     cD, cr, ph = _unpack(z, problem)
     r, D = problem.path.poses(cD, cr)
-    r_sub, D_sub = problem.W @ r, problem.W @ D
+    r_sub, D_sub = problem.path.sub_poses(cD, cr)
     out = []
     for c in range(2):
         cov = mean_coverage(problem.crops[c], problem.target, r_sub, D_sub, jacobian=jacobian)
@@ -452,7 +476,7 @@ def _uncertainty(z, problem: FitProblem, key):
         cD, cr, _ = _unpack(zz, problem)
         return problem.path.poses(cD, cr)[1].ravel()
 
-    G = jax.jacfwd(positions)(z)  # exact: the path is linear in z
+    G = jax.jacfwd(positions)(z)  # exact for the linear models; the arc's linearisation
     cov_D = G @ cov_z @ G.T
     n = problem.path.moments
     blocks = cov_D.reshape(n, 3, n, 3)
@@ -491,12 +515,16 @@ def _fit_one(problem: FitProblem, config: FitConfig) -> FitResult:
     D_cov, D_sd, crlb, rms = _uncertainty(z, problem, jax.random.PRNGKey(0))
     cD, cr, ph = _unpack(z, problem)
     r, D = problem.path.poses(cD, cr)
+    r_sub, D_sub = problem.path.sub_poses(cD, cr)
     K = problem.cD0.shape[0]
     free_orders = jnp.sum(problem.pin[: 3 * K : 3] == 0)
+    degree = -1 if problem.path.kind == "arc" else free_orders - 1
     chi2 = _image_chi2(z, problem)
     return FitResult(
         r=r,
         D=D,
+        r_sub=r_sub,
+        D_sub=D_sub,
         D_cov=D_cov,
         D_sd=D_sd,
         crlb_mm=crlb,
@@ -509,7 +537,7 @@ def _fit_one(problem: FitProblem, config: FitConfig) -> FitResult:
         D0=problem.D0,
         params=z,
         chi2=chi2,
-        degree=free_orders - 1,
+        degree=jnp.asarray(degree),
         # Akaike's criterion over the free parameters (pinned ones are not free).
         aic=chi2 + 2.0 * jnp.sum(problem.pin == 0),
     )
@@ -530,7 +558,38 @@ def _without_offsets(problem: FitProblem) -> FitProblem:
 _solve_jit = eqx.filter_jit(_fit_one)
 _batch_jit = eqx.filter_jit(jax.vmap(_fit_one, in_axes=(0, None)))
 
-_PIN = 1e4  # whitened residual per scaled unit: holds a pinned coefficient to ~1e-4 px
+
+def _layout_pins(path: PathModel, K: int, Kr: int) -> Array:
+    """The pins a path model's parameter layout needs: for the arc, the coefficient
+    entries it does not use (`path.PathModel`); none for the other models."""
+    pin = np.zeros((K, 3))
+    if path.kind == "arc":
+        pin[ARC_ROWS - 1, 1:] = _PIN
+        pin[ARC_ROWS:] = _PIN
+    return jnp.asarray(np.concatenate([pin.ravel(), np.zeros(2 * Kr + 4)]))
+
+
+def _as_arc(problem: FitProblem, result: FitResult) -> FitProblem:
+    """The problem with the arc path model, started from `result`'s path (batched or not)."""
+    arc = dataclasses.replace(problem.path, kind="arc")
+
+    def one(problem, arc, params):
+        cD, cr, ph = _unpack(params, problem)
+        r, D = problem.path.poses(cD, cr)
+        cDa, _ = arc.fit_coefficients(r, D)
+        return cDa, cr, ph
+
+    f = jax.vmap(one) if result.params.ndim > 1 else one
+    cD, cr, ph = f(problem, arc, result.params)
+    pin = _layout_pins(arc, cD.shape[-2], cr.shape[-2])
+    return dataclasses.replace(
+        problem,
+        path=arc,
+        cD0=cD,
+        cr0=cr,
+        phot0=ph,
+        pin=jnp.broadcast_to(pin, problem.pin.shape),
+    )
 
 
 def _pin_vector(problem: FitProblem, degree: int) -> Array:
@@ -542,49 +601,89 @@ def _pin_vector(problem: FitProblem, degree: int) -> Array:
     return jnp.broadcast_to(jnp.asarray(pin), problem.pin.shape)
 
 
-def _staged(run, problem: FitProblem, config: FitConfig) -> FitResult:
-    """Fit each candidate degree in turn, warm-started, and keep the smallest AIC.
+def _where(mask, new, old):
+    """Elementwise choice between two pytrees of (batched or single) results."""
+
+    def pick(x, y):
+        return jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim)), x, y)
+
+    return jax.tree.map(pick, new, old)
+
+
+def _warm(problem: FitProblem, result: FitResult) -> FitProblem:
+    """The problem started where `result` ended (batched or not)."""
+    unpack = jax.vmap(_unpack) if result.params.ndim > 1 else _unpack
+    cD, cr, ph = unpack(result.params, problem)
+    return dataclasses.replace(problem, cD0=cD, cr0=cr, phot0=ph)
+
+
+def _staged(
+    run,
+    problem: FitProblem,
+    config: FitConfig,
+    degrees: Sequence[int] | None = None,
+    best: FitResult | None = None,
+    arc: bool | None = None,
+) -> FitResult:
+    """Fit the candidate degrees in turn, each warm-started from the last; stop at the
+    first degree whose AIC is no better than the best so far; then (`arc`, default
+    `config.arc`) the arc from the best; keep the smallest AIC.
 
     `run` solves one stage (a single or a vmapped problem); the selection is elementwise,
-    so the same code serves `solve` and `fit_batch`.
+    so the same code serves `solve` and `fit_batch` (a batch stops when none of its
+    problems improved; the others keep their best). `degrees` overrides
+    `config.degrees` without recompiling (they are not read inside the jit); `best` is a
+    fit of this problem to continue from (its stages' steps are counted).
+    Stopping early: on Table 1's 29 captures × 4 starts, a degree that did not improve on
+    the last never led to a better AIC at the next, and skipping it saves the longest
+    stages (degree 6 often runs to `max_steps` when degree 4 already fits).
     """
     if config.path != "poly" or config.degree != "auto":
         return run(problem, config)
-    best, total_steps = None, 0
-    for d in sorted(set(config.degrees)):
+    degrees = sorted(set(config.degrees if degrees is None else degrees))
+    total_steps = 0 if best is None else best.steps
+    active = None if best is None else jnp.ones(best.aic.shape, bool)
+    if best is not None:
+        problem = _warm(problem, best)
+    for d in degrees:
         problem = dataclasses.replace(problem, pin=_pin_vector(problem, d))
         res = run(problem, config)
         total_steps = total_steps + res.steps
         if best is None:
-            best = res
+            best, active = res, jnp.ones(res.aic.shape, bool)
         else:
-            better = res.aic < best.aic
-
-            def pick(new, old, better=better):
-                return jnp.where(
-                    better.reshape(better.shape + (1,) * (new.ndim - better.ndim)), new, old
-                )
-
-            best = jax.tree.map(pick, res, best)
+            active = active & (res.aic < best.aic)
+            best = _where(active, res, best)
+            if not bool(jnp.any(active)):
+                break
         # Warm start: the next stage begins where this one ended (the orders it adds at
         # the values they had, pinned, in this stage: 0 for a straight start).
-        cD, cr, ph = (
-            jax.vmap(_unpack)(res.params, problem)
-            if res.params.ndim > 1
-            else _unpack(res.params, problem)
-        )
-        problem = dataclasses.replace(problem, cD0=cD, cr0=cr, phot0=ph)
+        problem = _warm(problem, res)
+    if (config.arc if arc is None else arc) and problem.cD0.shape[-2] >= ARC_ROWS:
+        res = run(_as_arc(problem, best), config)
+        total_steps = total_steps + res.steps
+        best = _where(res.aic < best.aic + ARC_AIC_MARGIN, res, best)
     return dataclasses.replace(best, steps=total_steps)
 
 
-def solve(problem: FitProblem, config: FitConfig = FitConfig()) -> FitResult:
+def solve(
+    problem: FitProblem,
+    config: FitConfig = FitConfig(),
+    *,
+    degrees: Sequence[int] | None = None,
+    best: FitResult | None = None,
+    arc: bool | None = None,
+) -> FitResult:
     """Fit one target: LM from the problem's initial path, then the Fisher covariance.
 
     With `config.degree == "auto"` the candidate degrees are fitted in turn (see
-    `FitConfig`); `FitResult.steps` is then the total over the stages and
-    `FitResult.degree` the degree kept.
+    `_staged`); `FitResult.steps` is then the total over the stages and
+    `FitResult.degree` the degree kept. `degrees` fits only those candidates (e.g. the
+    lowest, to compare starts cheaply), `best` continues from an earlier fit of the same
+    problem (e.g. that comparison's winner), both without recompiling; `arc` overrides
+    `config.arc` (the arc is one more compilation: a new path model).
     """
-    return _staged(_solve_jit, _without_offsets(problem), config)
+    return _staged(_solve_jit, _without_offsets(problem), config, degrees, best, arc)
 
 
 def fit_target(
@@ -617,12 +716,21 @@ def stack_problems(problems: list[FitProblem]) -> FitProblem:
     return jax.tree.map(lambda *xs: jnp.stack(xs), *problems)
 
 
-def fit_batch(problems: FitProblem, config: FitConfig = FitConfig(), *, devices=None) -> FitResult:
+def fit_batch(
+    problems: FitProblem,
+    config: FitConfig = FitConfig(),
+    *,
+    devices=None,
+    degrees: Sequence[int] | None = None,
+    best: FitResult | None = None,
+    arc: bool | None = None,
+) -> FitResult:
     """Fit a stacked batch of problems (`stack_problems`), vmapped and sharded over devices.
 
     The batch axis is split over `devices` (default: all of `jax.devices()`, across hosts
     when `jax.distributed` is initialised) with a `NamedSharding`; the batch is padded to a
-    multiple of the device count and the padding dropped from the result.
+    multiple of the device count and the padding dropped from the result. `degrees`,
+    `best` (a stacked result of the same batch) and `arc` are as for `solve`.
     """
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
@@ -630,12 +738,15 @@ def fit_batch(problems: FitProblem, config: FitConfig = FitConfig(), *, devices=
     b = jax.tree.leaves(problems)[0].shape[0]
     nd = len(devices)
     pad = (-b) % nd
+
+    def padded(tree):  # repeat the last element up to a multiple of the device count
+        return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), tree)
+
     if pad:
-        problems = jax.tree.map(
-            lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), problems
-        )
+        problems = padded(problems)
+        best = None if best is None else padded(best)
     mesh = Mesh(np.array(devices), ("batch",))
     shard = NamedSharding(mesh, PartitionSpec("batch"))
     problems = jax.device_put(problems, shard)
-    out = _staged(_batch_jit, problems, config)
+    out = _staged(_batch_jit, problems, config, degrees, best, arc)
     return jax.tree.map(lambda x: x[:b], out)

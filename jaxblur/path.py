@@ -1,10 +1,10 @@
 """Path models: the per-moment poses (r_i, D_i) of the SMP model as functions of few parameters.
 
-Every model here is *linear* in its parameters: D = B_D · C_D and (rx, ry) = B_r · C_r with
-fixed basis matrices over the N moments, and rz (the spin of the circle about its own
-normal, which no image of a circular dot shows) held fixed. Linearity gives a
-least-squares initialisation from any initial path and exact covariance propagation from
-the parameters to the moments.
+The tilt is always linear in its parameters, (rx, ry) = B_r · C_r with a fixed basis over
+the N moments, and rz (the spin of the circle about its own normal, which no image of a
+circular dot shows) held fixed. The position models "poly", "spline" and "free" are linear
+too, D = B_D · C_D, which gives a least-squares initialisation from any initial path and
+exact covariance propagation from the parameters to the moments; "arc" is not.
 
 - "poly": Legendre polynomials of τ = 2t − 1 (well conditioned), degree `degree` for the
   position and `tilt_degree` for the tilt. The default (3 and 1) follows a helical arc over
@@ -13,16 +13,26 @@ the parameters to the moments.
 - "free": one pose per moment (B = I). Free per-moment poses are not identifiable alone
   (any order of the moments blurs alike): the fit adds a smoothness prior on second
   differences (`smoothness_mm`, see `fit.FitConfig`).
+- "arc": an elliptic arc plus a linear drift, D(τ) = c + v·x + a·f1(s, x) + b·f2(s, x),
+  x = 2t − 1, with f1, f2 the cosine and sine of the swept angle s·x/2 (`_arc_shapes`):
+  13 parameters for any single-frequency motion — a rotation about a fixed axis seen at
+  any angle, a helix (the canonical scenario's paths, exactly), a vibration with drift.
+  A polynomial needs degree 5–6 to follow a 270° arc to 0.005 mm (21 parameters at
+  degree 6), and each extra order costs precision: on the canonical captures the
+  Cramér–Rao bound of the arc's positions is 0.019 / 0.019 / 0.031 mm at 3 / 10 / 30 px
+  of blur against 0.026 / 0.022 / 0.036 mm for degree 4, which is itself biased by
+  0.003 / 0.009 / 0.026 mm on those arcs (scratch analysis of Table 1's captures).
 """
 
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .render import moment_times
+from .render import moment_times, sample_matrix
 
 __all__ = ["PathModel", "make_path_model"]
 
@@ -59,17 +69,56 @@ def _bspline(t: np.ndarray, knots: int) -> np.ndarray:
     return B[:, :nb]
 
 
+ARC_ROWS = 5  # the arc's coefficient rows: c, v, a, b, (s, 0, 0)
+_ARC_SPANS = np.linspace(0.05, 2.0 * np.pi, 126)  # the starting grid of `fit_coefficients`
+
+
+def _arc_shapes(x: Float[Array, "N"], s, at: Float[Array, "M"] | None = None):
+    """The arc's shape functions (f1, f2) for a span s (rad), evaluated at times `at`
+    (default: the moments x = 2t − 1 themselves).
+
+    cos and sin of the swept angle s·x/2, less their least-squares constant and linear
+    parts over the moments (those are the path's mean and velocity, c and v), scaled to
+    unit RMS over the moments: their coefficients a, b are in mm of the path's actual
+    bend, and stay finite as s → 0, where f1, f2 tend to the quadratic and the cubic. s is
+    floored smoothly at 0.01 rad (√(s² + 10⁻⁴)): the path is even in s, and cos − 1 is
+    written as −2 sin²(·/2), so nothing cancels catastrophically near 0.
+    """
+    at = x if at is None else at
+    s = jnp.sqrt(s * s + 1e-4)
+
+    def raw(u):
+        half = 0.25 * s * u
+        return -2.0 * jnp.sin(half) ** 2, jnp.sin(2.0 * half)
+
+    A = jnp.stack([jnp.ones_like(x), x], axis=-1)
+    out = []
+    for g, h in zip(raw(x), raw(at), strict=True):
+        ab = jnp.linalg.solve(A.T @ A, A.T @ g)
+        rms = jnp.sqrt(jnp.mean((g - A @ ab) ** 2))
+        out.append((h - ab[0] - ab[1] * at) / rms)
+    return out[0], out[1]
+
+
 class PathModel(eqx.Module):
-    """A linear path model over N moments (see the module docstring).
+    """A path model over N moments (see the module docstring).
 
     basis_D (N, K) maps the position coefficients (K, 3) to D (N, 3) in mm; basis_r
     (N, Kr) maps the tilt coefficients (Kr, 2) to (rx, ry) (N, 2) in radians; rz (N,) is
-    fixed.
+    fixed. The sub_ fields are the same at the M = N·S sub-sample times of the exposure
+    integration (`sub_poses`). For kind "arc", the first rows of the position
+    coefficients are the arc's (c, v, a, b, (s, 0, 0)) and the rest unused, so that an arc
+    and a polynomial over the same K share one parameter layout (`fit` compares and
+    stacks their results); basis_D is the Legendre basis, whose first two columns are the
+    arc's 1 and x.
     """
 
     basis_D: Float[Array, "N K"]
     basis_r: Float[Array, "N Kr"]
     rz: Float[Array, "N"]
+    sub_basis_D: Float[Array, "M K"]
+    sub_basis_r: Float[Array, "M Kr"]
+    sub_rz: Float[Array, "M"]
     kind: str = eqx.field(static=True)
 
     @property
@@ -82,15 +131,68 @@ class PathModel(eqx.Module):
 
     def poses(self, cD: Float[Array, "K 3"], cr: Float[Array, "Kr 2"]):
         """(r (N, 3), D (N, 3)) from the coefficients."""
-        D = self.basis_D @ cD
+        if self.kind == "arc":
+            one, x = self.basis_D[:, :1], self.basis_D[:, 1]
+            f1, f2 = _arc_shapes(x, cD[4, 0])
+            D = one * cD[0] + x[:, None] * cD[1] + f1[:, None] * cD[2] + f2[:, None] * cD[3]
+        else:
+            D = self.basis_D @ cD
         rxy = self.basis_r @ cr
         return jnp.concatenate([rxy, self.rz[:, None]], axis=-1), D
 
+    def sub_poses(self, cD: Float[Array, "K 3"], cr: Float[Array, "Kr 2"]):
+        """(r (M, 3), D (M, 3)) at the exposure's sub-sample times.
+
+        The continuous models are evaluated there, on the path itself: a chord between
+        moments cuts the corners of a curved path (on a 30 px, 270° arc by ≈ 0.05 px on
+        average, ≈ 0.02 mm, as large as the path's error bound), a bias the fit would
+        absorb into the moments. "free" poses are interpolated linearly between moments
+        (`render.sample_matrix`), as the renderer does from per-moment poses.
+        """
+        if self.kind == "arc":
+            x, xs = self.basis_D[:, 1], self.sub_basis_D[:, 1]
+            f1, f2 = _arc_shapes(x, cD[4, 0], xs)
+            one = self.sub_basis_D[:, :1]
+            D = one * cD[0] + xs[:, None] * cD[1] + f1[:, None] * cD[2] + f2[:, None] * cD[3]
+        else:
+            D = self.sub_basis_D @ cD
+        rxy = self.sub_basis_r @ cr
+        return jnp.concatenate([rxy, self.sub_rz[:, None]], axis=-1), D
+
     def fit_coefficients(self, r: Float[Array, "N 3"], D: Float[Array, "N 3"]):
-        """Least-squares coefficients that best reproduce a given per-moment path."""
-        cD = jnp.linalg.lstsq(self.basis_D, jnp.asarray(D))[0]
+        """Least-squares coefficients that best reproduce a given per-moment path.
+
+        For "arc": for each span s the arc is linear in c, v, a, b (a variable
+        projection), so s is the best of a grid over (0, 2π], refined by golden-section
+        search between the grid's neighbours.
+        """
+        D = jnp.asarray(D)
         cr = jnp.linalg.lstsq(self.basis_r, jnp.asarray(r)[:, :2])[0]
-        return cD, cr
+        if self.kind != "arc":
+            return jnp.linalg.lstsq(self.basis_D, D)[0], cr
+
+        def for_span(s):
+            f1, f2 = _arc_shapes(self.basis_D[:, 1], s)
+            A = jnp.stack([self.basis_D[:, 0], self.basis_D[:, 1], f1, f2], axis=-1)
+            coef = jnp.linalg.lstsq(A, D)[0]
+            return coef, jnp.sum((A @ coef - D) ** 2)
+
+        spans = jnp.asarray(_ARC_SPANS, D.dtype)
+        j = jnp.argmin(jax.vmap(for_span)(spans)[1])
+        lo, hi = spans[jnp.maximum(j - 1, 0)], spans[jnp.minimum(j + 1, spans.size - 1)]
+        g = (np.sqrt(5.0) - 1.0) / 2.0
+
+        def golden(_, ab):
+            a, b = ab
+            c, d = b - g * (b - a), a + g * (b - a)
+            left = for_span(c)[1] < for_span(d)[1]
+            return jnp.where(left, a, c), jnp.where(left, d, b)
+
+        lo, hi = jax.lax.fori_loop(0, 40, golden, (lo, hi))
+        s_best = 0.5 * (lo + hi)
+        coef = for_span(s_best)[0]
+        cD = jnp.zeros((self.basis_D.shape[1], 3), D.dtype)
+        return cD.at[:4].set(coef).at[4, 0].set(s_best), cr
 
 
 def make_path_model(
@@ -101,27 +203,43 @@ def make_path_model(
     tilt_degree: int = 1,
     knots: int = 2,
     rz: float | np.ndarray = 0.0,
+    substeps: int = 1,
 ) -> PathModel:
-    """Build a `PathModel` of the given kind ("poly", "spline" or "free") over N moments."""
+    """Build a `PathModel` of the given kind ("poly", "spline", "free", "arc") over N
+    moments, with `substeps` sub-samples per moment for the exposure integration (their
+    times as in `render.sample_matrix`: evenly spread in each moment's interval)."""
     n = int(moments)
     if n < 1:
         raise ValueError(f"`moments={moments}` must be a positive integer")
+    if int(substeps) < 1:
+        raise ValueError(f"`substeps={substeps}` must be a positive integer")
     t = moment_times(n)
+    ts = moment_times(n * int(substeps))  # the sub-times, (i + (j + ½)/S) / N
+    W = sample_matrix(n, int(substeps))
     if kind == "poly":
         if degree < 0 or tilt_degree < 0:
             raise ValueError(f"`degree={degree}`, `tilt_degree={tilt_degree}` must be ≥ 0")
-        BD = _legendre(t, min(degree, n - 1))
-        Br = _legendre(t, min(tilt_degree, n - 1))
+        basis_D = lambda u: _legendre(u, min(degree, n - 1))  # noqa: E731
     elif kind == "spline":
         if knots < 0:
             raise ValueError(f"`knots={knots}` must be ≥ 0")
-        BD = _bspline(t, knots)
-        Br = _legendre(t, min(tilt_degree, n - 1))
+        basis_D = lambda u: _bspline(u, knots)  # noqa: E731
     elif kind == "free":
-        BD = np.eye(n)
-        Br = np.eye(n)
+        basis_D = None
+    elif kind == "arc":
+        if n < ARC_ROWS:
+            raise ValueError(f"`path='arc'` needs ≥ {ARC_ROWS} moments, got {moments}")
+        # K = the polynomial's rows at `degree`, at least the arc's: one layout for both.
+        basis_D = lambda u: _legendre(u, max(ARC_ROWS - 1, min(degree, n - 1)))  # noqa: E731
     else:
-        raise ValueError(f"`path={kind!r}` must be 'poly', 'spline' or 'free'")
+        raise ValueError(f"`path={kind!r}` must be 'poly', 'spline', 'free' or 'arc'")
+    if basis_D is None:
+        BD, Br, BDs, Brs = np.eye(n), np.eye(n), W, W
+    else:
+        BD, BDs = basis_D(t), basis_D(ts)
+        Br, Brs = _legendre(t, min(tilt_degree, n - 1)), _legendre(ts, min(tilt_degree, n - 1))
     rz_arr = np.broadcast_to(np.asarray(rz, dtype=float), (n,)).copy()
     f = jnp.result_type(float)
-    return PathModel(jnp.asarray(BD, f), jnp.asarray(Br, f), jnp.asarray(rz_arr, f), kind)
+    return PathModel(
+        *(jnp.asarray(x, f) for x in (BD, Br, rz_arr, BDs, Brs, W @ rz_arr)), kind=kind
+    )

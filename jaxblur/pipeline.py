@@ -222,17 +222,10 @@ def _view_start(capture: Capture, tg: Target, D: np.ndarray, camera: int) -> np.
     return np.asarray(cam.center) + z * np.asarray(dirs)
 
 
-def _better(a: FitResult, b: FitResult) -> FitResult:
-    """Of two fits of the same dot, the one with the smaller AIC (χ² + 2k, see
-    `FitConfig.degree`), elementwise; within 2 of each other (no evidence either way),
-    the second (`b`)."""
-    pick_a = a.aic < b.aic - 2.0
-
-    def pick(x, y):
-        m = pick_a.reshape(pick_a.shape + (1,) * (x.ndim - pick_a.ndim))
-        return jnp.where(m, x, y)
-
-    return jax.tree.map(pick, a, b)
+def _second_wins(a: FitResult, b: FitResult) -> bool:
+    """Of two fits of the same dot, whether the second has the smaller AIC (χ² + 2k, see
+    `FitConfig.degree`); within 2 of each other (no evidence either way), the second."""
+    return not bool(a.aic < b.aic - 2.0)
 
 
 STARTS = (1, 2, 4)
@@ -248,27 +241,45 @@ def _multistart(prep: PreparedCapture, ks: list[int], run, starts: int = 4) -> l
     local minimum that no small perturbation leaves; one view alone has no pairing to get
     wrong, and its path is a start from which the stereo fit only has the depth to find.
     `starts` = 1 keeps only the first, 2 the first two (faster, less robust).
-    `run` fits a list of problems (one by one, or as one batch) and returns their results.
+
+    With the default degree="auto", the starts race at the lowest candidate degree and
+    only the winner goes on to the higher ones (`fit.solve(degrees=, best=)`): on Table
+    1's 29 captures the start with the lowest χ² at degree 2 was always the one whose
+    full staged fit had the lowest AIC, and the higher-degree stages are the long ones.
+    The winner alone gets the arc stage (`FitConfig.arc`), as do fits from one start.
+    `run(problems, degrees=None, best=None, arc=None)` fits a list of problems (one by
+    one, or as one batch; the keywords as for `fit.solve`) and returns their results.
     """
     if starts not in STARTS:
         raise ValueError(f"`starts={starts!r}` must be one of {STARTS}")
+    cfg = prep.config or FitConfig()
+    race = cfg.path == "poly" and cfg.degree == "auto"
+    lowest = [min(cfg.degrees)] if race else None
     rig = prep.capture.rig
     first = [prep.problems[k] for k in ks]
-    best = run(first)
-    if starts >= 2:
-        alt = run([prep.alternatives[k] for k in ks])
-        best = [_better(a, b) for a, b in zip(best, alt, strict=True)]
+    cands = [first] + ([[prep.alternatives[k] for k in ks]] if starts >= 2 else [])
+    fits = [run(ps, lowest, arc=False) for ps in cands]
     for c in (0, 1) if starts == 4 else ():
-        mono = run([monocular(p, c, rig) for p in first])
-        from_view = [
-            prep.problem_for(
-                k,
-                np.asarray(m.r),
-                _view_start(prep.capture, prep.targets[k], np.asarray(m.D), c),
-            )
-            for k, m in zip(ks, mono, strict=True)
-        ]
-        best = [_better(b, r) for b, r in zip(best, run(from_view), strict=True)]
+        mono = run([monocular(p, c, rig) for p in first], arc=False)
+        cands.append(
+            [
+                prep.problem_for(
+                    k,
+                    np.asarray(m.r),
+                    _view_start(prep.capture, prep.targets[k], np.asarray(m.D), c),
+                )
+                for k, m in zip(ks, mono, strict=True)
+            ]
+        )
+        fits.append(run(cands[-1], lowest, arc=False))
+    best, best_problem = list(fits[0]), list(cands[0])
+    for ps, rs in zip(cands[1:], fits[1:], strict=True):
+        for j, (p, r) in enumerate(zip(ps, rs, strict=True)):
+            if _second_wins(best[j], r):
+                best[j], best_problem[j] = r, p
+    if race:
+        higher = [d for d in sorted(set(cfg.degrees)) if d > lowest[0]]
+        best = run(best_problem, higher, best)  # then the arc, with `config.arc`
     # Report the streak-end path as the initial path (the contract's initial_moments).
     return [dataclasses.replace(b, r0=p.r0, D0=p.D0) for b, p in zip(best, first, strict=True)]
 
@@ -300,8 +311,10 @@ def fit_capture(
     fitted = []
     if batch:
 
-        def run(ps):
-            res = fit_batch(stack_problems(ps), config)
+        def run(ps, degrees=None, best=None, arc=None):
+            if best is not None:
+                best = jax.tree.map(lambda *xs: jnp.stack(xs), *best)
+            res = fit_batch(stack_problems(ps), config, degrees=degrees, best=best, arc=arc)
             return [jax.tree.map(lambda x, k=k: x[k], res) for k in range(len(ps))]
 
         t0 = time.perf_counter()
@@ -313,8 +326,12 @@ def fit_capture(
     else:
         bar = _Progress(len(problems), "fitting dots", progress)
 
-        def run(ps):
-            return [solve(p, config) for p in ps]
+        def run(ps, degrees=None, best=None, arc=None):
+            best = [None] * len(ps) if best is None else best
+            return [
+                solve(p, config, degrees=degrees, best=b, arc=arc)
+                for p, b in zip(ps, best, strict=True)
+            ]
 
         for k, (tg, win) in enumerate(zip(usable, windows, strict=True)):
             t0 = time.perf_counter()
@@ -401,7 +418,12 @@ def _fit_from_args(capture: Capture, args) -> tuple[list[FittedTarget], list[dic
 
 def _add_common(p: argparse.ArgumentParser):
     p.add_argument("--moments", type=int, default=None, help="moments N (default: capture.json's)")
-    p.add_argument("--path", default="poly", choices=["poly", "spline", "free"], help="path model")
+    p.add_argument(
+        "--path",
+        default="poly",
+        choices=["poly", "spline", "free", "arc"],
+        help="path model (poly: degree chosen per dot, then the arc if its AIC is lower)",
+    )
     p.add_argument("--solver", default="optimistix", choices=["optimistix", "jaxopt"])
     p.add_argument("--max-steps", type=int, default=100, help="LM step limit")
     p.add_argument("--batch", action="store_true", help="fit all dots at once (vmapped, sharded)")

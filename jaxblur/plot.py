@@ -28,9 +28,9 @@ import numpy as np
 from .render import (
     DotTarget,
     Photometry,
+    blurred_image,
     make_crop,
     pmp_image,
-    render_smp,
     substep_poses,
     substeps_for,
 )
@@ -150,12 +150,14 @@ def fit_images(
 ) -> FitImages:
     """The observed crops of one fitted target and the model images at its path.
 
-    model: "smp" (the fit's own renderer, `render.render_smp`, with the exposure integrated
-    between moments) or "pmp" (the traditional homography-warp baseline, `render.pmp_image`,
+    model: "smp" (the fit's own renderer, `render.blurred_image`, over the exposure's
+    sub-samples) or "pmp" (the traditional homography-warp baseline, `render.pmp_image`,
     fed the same sub-sample poses so that only the model differs, not the time sampling).
-    path: "fitted" (FitResult.r, D) or "initial" (r0, D0). Photometry is the fitted
-    [background, contrast] of each camera in both cases. substeps: default as the fit
-    picks them (≤ 0.5 px of motion between sub-samples).
+    path: "fitted" (the fit's own sub-sample poses, `FitResult.r_sub`, `D_sub`: its path
+    at the sub-times) or "initial" (r0, D0, interpolated between moments as
+    `render.render_smp` does). Photometry is the fitted [background, contrast] of each
+    camera in both cases. substeps: default as the fit picks them (≤ 0.5 px of motion
+    between sub-samples); given, the fitted moments are interpolated too.
     """
     if model not in ("smp", "pmp"):
         raise ValueError(f"`model={model!r}` must be 'smp' or 'pmp'")
@@ -164,6 +166,11 @@ def fit_images(
     res = fitted.result
     r, D = (res.r, res.D) if path == "fitted" else (res.r0, res.D0)
     S = int(substeps or _substeps(capture, np.asarray(D)))
+    if path == "fitted" and substeps is None:
+        # The fit's own exposure integration: its path at its sub-sample times.
+        r_sub, D_sub = res.r_sub, res.D_sub
+    else:
+        r_sub, D_sub = substep_poses(r, D, S)
     target = DotTarget(capture.radius_mm, capture.polarity)
     phot = np.asarray(res.photometry)
     obs, mod = [], []
@@ -173,9 +180,8 @@ def fit_images(
         crop = make_crop(cam, u0, v0, w, h)
         ph = Photometry(phot[c, 0], phot[c, 1])
         if model == "smp":
-            m = render_smp(crop, target, ph, r, D, substeps=S)
+            m = blurred_image(crop, target, ph, r_sub, D_sub)
         else:
-            r_sub, D_sub = substep_poses(r, D, S)
             m = pmp_image(crop, cam, target, ph, r_sub, D_sub)
         obs.append(np.asarray(img[v0 : v0 + h, u0 : u0 + w], dtype=float))
         mod.append(np.asarray(m, dtype=float))

@@ -13,7 +13,9 @@ fixed blur.
 The blurred image is the average of those images (eq. 19–20). The exposure is integrated
 between moments: each moment stands for the interval [t_i − 1/2N, t_i + 1/2N], sampled at
 `substeps` sub-times on the piecewise-linear path through the moments' poses, so a
-continuous exposure is modelled without the ghosting of N discrete images.
+continuous exposure is modelled without the ghosting of N discrete images. (The fit passes
+its path model evaluated at the same sub-times instead, `path.PathModel.sub_poses`: chords
+between moments cut the corners of a curved path.)
 
 The per-moment structure (each sub-sample's image depends on its own pose only) is exposed
 twice: `sample_jacobian` gives the 6-column blocks, and `mean_coverage` carries a

@@ -39,9 +39,9 @@ from jaxblur.metrics import path_error
 from jaxblur.pipeline import prepare_capture
 
 SEED, BLUR, MOMENTS, N_TARGETS = 1, 6.0, 8, 2
-# Measured (seed 1, 2 CPU cores): path errors 0.027 mm for both dots, 1.2–1.3× the CRLB
-# prediction, initial errors ~0.7 mm (≥ 24× larger). The bounds leave room for noise in
-# other seeds without letting a biased or stuck fit through.
+# Measured (seed 1, 2 CPU cores): path errors 0.022 and 0.012 mm (the arc; the best
+# polynomial 0.027 and 0.015), initial errors ~0.7 mm (≥ 24× larger). The bounds leave
+# room for noise in other seeds without letting a biased or stuck fit through.
 CRLB_FACTOR = 3.0
 INITIAL_FACTOR = 5.0
 
@@ -147,6 +147,20 @@ def test_fit_recovers_the_synthetic_truth(scene, fits):
         assert err <= err0 / INITIAL_FACTOR, f"dot {k}: {err:.4f} mm vs initial {err0:.4f} mm"
 
 
+def test_the_arc_is_kept_on_helical_truth(scene, fits):
+    """The truth is helical (the canonical scenario): after the polynomial degrees the fit
+    tries the elliptic arc and keeps it (FitResult.degree −1); its path is no worse than
+    the best polynomial's (`arc=False`: the same compiled stages without the arc)."""
+    _, problems, true_paths, _, _ = scene
+    assert all(int(r.degree) == -1 for r in fits), [int(r.degree) for r in fits]
+    err = [path_error(np.asarray(r.D), Dt) for r, Dt in zip(fits, true_paths, strict=True)]
+    poly = [solve(p, arc=False) for p in problems]
+    assert all(int(r.degree) >= 2 for r in poly)
+    err_poly = [path_error(np.asarray(r.D), Dt) for r, Dt in zip(poly, true_paths, strict=True)]
+    # Measured (seed 1): arc 0.022 / 0.012 mm, best polynomial 0.027 / 0.015 mm.
+    assert np.mean(err) <= np.mean(err_poly), (err, err_poly)
+
+
 def test_uncertainty_is_consistent(fits):
     for res in fits:
         sd = np.asarray(res.D_sd)
@@ -208,8 +222,10 @@ def test_monocular_fit_finds_the_view_path(scene):
 # ------------------------------------------------------------------------------ batches
 def test_stack_problems_refuses_mismatched_shapes(scene):
     _, problems, _, _, _ = scene
-    # Another substep count: the sample matrix W has another shape.
-    other = dataclasses.replace(problems[1], W=problems[1].W[:-1])
+    # Another substep count: the path's sub-sample basis has another shape.
+    path = problems[1].path
+    path = dataclasses.replace(path, sub_basis_D=path.sub_basis_D[:-1])
+    other = dataclasses.replace(problems[1], path=path)
     with pytest.raises(ValueError, match="problem 1 differs"):
         stack_problems([problems[0], other])
 
