@@ -48,13 +48,22 @@ __all__ = [
 
 @dataclass
 class FittedTarget:
-    """One target's detection, windows and fit."""
+    """One target's detection, windows and fit; `model` names the path model kept
+    (`model_name`)."""
 
     id: int
     target: Target
     windows: tuple[tuple[int, int, int, int], tuple[int, int, int, int]]
     result: FitResult
     seconds: float
+    model: str = ""
+
+
+def model_name(config: FitConfig, result: FitResult) -> str:
+    """The path model a fit kept: "arc", "poly<degree>" (e.g. "poly4"), "spline", "free"."""
+    if config.path == "arc" or (config.path == "poly" and int(result.degree) == -1):
+        return "arc"
+    return f"poly{int(result.degree)}" if config.path == "poly" else config.path
 
 
 class _Progress:
@@ -322,7 +331,7 @@ def fit_capture(
         jax.block_until_ready(res)
         dt = (time.perf_counter() - t0) / len(problems)
         for k, (tg, win) in enumerate(zip(usable, windows, strict=True)):
-            fitted.append(FittedTarget(k, tg, win, res[k], dt))
+            fitted.append(FittedTarget(k, tg, win, res[k], dt, model_name(config, res[k])))
     else:
         bar = _Progress(len(problems), "fitting dots", progress)
 
@@ -338,9 +347,10 @@ def fit_capture(
             (res,) = _multistart(prep, [k], run, starts)
             jax.block_until_ready(res)
             dt = time.perf_counter() - t0
-            fitted.append(FittedTarget(k, tg, win, res, dt))
+            fitted.append(FittedTarget(k, tg, win, res, dt, model_name(config, res)))
             bar.update(
-                f"dot {k}: {int(res.steps)} steps{'' if bool(res.converged) else ' NOT converged'}"
+                f"dot {k}: {fitted[-1].model}, {int(res.steps)} steps"
+                f"{'' if bool(res.converged) else ' NOT converged'}"
             )
         bar.close()
     for f in fitted:
@@ -380,6 +390,7 @@ def result_dict(capture: Capture, fitted: list[FittedTarget], skipped: list[dict
                 "left_px": np.asarray(f.target.left.centroid).tolist(),
                 "right_px": np.asarray(f.target.right.centroid).tolist(),
                 "converged": bool(res.converged),
+                "path_model": f.model,
                 "steps": int(res.steps),
                 "residual_rms": float(res.residual_rms),
                 "noise_sigma": float(res.noise_sigma),
@@ -498,8 +509,9 @@ def _run_demo(args) -> int:
         fitted, skipped = _fit_from_args(capture, args)
         write_result(folder / "result.json", result_dict(capture, fitted, skipped))
         true_paths = [np.array([m["D_mm"] for m in tt["moments"]]) for tt in truth["targets"]]
-        head = ("dot", "initial mm", "fitted mm", "CRLB mm", "steps", "conv", "s")
-        print(" ".join(f"{h:>{w}}" for h, w in zip(head, (3, 10, 10, 8, 5, 5, 6), strict=True)))
+        head = ("dot", "initial mm", "fitted mm", "CRLB mm", "model", "steps", "conv", "s")
+        widths = (3, 10, 10, 8, 6, 5, 5, 6)
+        print(" ".join(f"{h:>{w}}" for h, w in zip(head, widths, strict=True)))
         for f in fitted:
             # The truth dot nearest to this fit (detection order need not be synthesis order).
             D = np.asarray(f.result.D)
@@ -508,7 +520,8 @@ def _run_demo(args) -> int:
             e0 = path_error(np.asarray(f.result.D0), true_paths[j])
             print(
                 f"{f.id:>3} {e0:>10.4f} {errs[j]:>10.4f} {float(f.result.crlb_mm):>8.4f} "
-                f"{int(f.result.steps):>5} {str(bool(f.result.converged)):>5} {f.seconds:>6.2f}"
+                f"{f.model:>6} {int(f.result.steps):>5} {str(bool(f.result.converged)):>5} "
+                f"{f.seconds:>6.2f}"
             )
         if skipped:
             print(f"skipped: {skipped}")

@@ -131,11 +131,13 @@ def test_demo_prints_the_table(capsys):
     out = capsys.readouterr().out.splitlines()
     head = next(i for i, line in enumerate(out) if line.split()[:3] == ["dot", "initial", "mm"])
     assert out[head].split() == ["dot", "initial", "mm", "fitted", "mm", "CRLB", "mm"] + [
+        "model",
         "steps",
         "conv",
         "s",
     ]
     row = out[head + 1].split()
-    assert row[0] == "0" and row[5] == "True"
+    assert row[0] == "0" and row[6] == "True"
+    assert row[4] == "arc" or row[4] in {f"poly{d}" for d in (2, 4, 6)}, row
     initial, fitted, crlb = map(float, row[1:4])
     assert fitted <= 3.0 * crlb and fitted <= initial / 5.0

@@ -77,6 +77,7 @@ def test_result_json_follows_the_contract(run):
         assert len(tg["left_px"]) == 2 and len(tg["right_px"]) == 2
         assert tg["converged"] is True
         assert isinstance(tg["steps"], int) and tg["steps"] > 0
+        assert tg["path_model"] == "arc" or tg["path_model"] in {"poly2", "poly4", "poly6"}
         assert tg["noise_sigma"] > 0 and tg["residual_rms"] > 0
         for key, fields in (
             ("moments", {"t", "D_mm", "r_rad", "D_sd_mm"}),
