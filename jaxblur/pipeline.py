@@ -15,6 +15,7 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -223,12 +224,26 @@ def _view_start(capture: Capture, tg: Target, D: np.ndarray, camera: int) -> np.
     images hardly constrain that depth trend afterwards. A start that keeps one view's
     image path and no depth trend leaves the fit only the depth to find.
     """
-    cam = capture.rig.cameras[camera]
-    Xc = np.asarray(capture.rig.triangulate(tg.left.centroid, tg.right.centroid))
-    z = float(cam.depth(Xc))
-    _, dirs, _ = cam.pixel_rays(cam.project(jnp.asarray(D)))
+    return np.asarray(
+        _view_points(
+            capture.rig,
+            camera,
+            jnp.asarray(tg.left.centroid),
+            jnp.asarray(tg.right.centroid),
+            jnp.asarray(D),
+        )
+    )
+
+
+@eqx.filter_jit
+def _view_points(rig, camera: int, left_px, right_px, D):
+    # Jitted: run eagerly, the triangulation and the iterative undistortion compiled their
+    # loops anew on every call, ~1.4 s a start (most of a small dot's whole fit).
+    cam = rig.cameras[camera]
+    z = cam.depth(rig.triangulate(left_px, right_px))
+    _, dirs, _ = cam.pixel_rays(cam.project(D))
     # Rays from the camera centre, scaled to camera-frame depth z (their z component is 1).
-    return np.asarray(cam.center) + z * np.asarray(dirs)
+    return cam.center + z * dirs
 
 
 def _second_wins(a: FitResult, b: FitResult) -> bool:
