@@ -364,8 +364,8 @@ _SCALE_R = 0.1  # rad per scaled unit
 # "essentially no support" for the worse model, 4–7 as "considerably less". The arc is the
 # physical model of the rotating and vibrating parts this tool is for (the canonical
 # scenario's helices exactly), so it yields only to clear evidence. Measured on Table 1's
-# captures: with a margin of 2, AIC kept a polynomial on 3 of 10 dots at 3 and 10 px whose
-# errors were 1.5–3× the arc's (10 px seed 3: degree 2, 0.065 mm, arc 0.022 mm, AIC 3.9
+# captures: with a margin of 2, AIC kept a polynomial on 3 of 10 dots at 3 and 10 px, with
+# errors 1.0–3× the arc's (10 px seed 3: degree 2, 0.065 mm, arc 0.022 mm, AIC 3.9
 # apart), because the image hardly tells those paths apart; on a path that is not an arc,
 # a 10 px streak gives AIC differences in the hundreds.
 ARC_AIC_MARGIN = 10.0
