@@ -129,16 +129,20 @@ class PathModel(eqx.Module):
     def n_params(self) -> int:
         return 3 * self.basis_D.shape[1] + 2 * self.basis_r.shape[1]
 
+    def _evaluate(self, cD, cr, BD, Br, rz):
+        """(r, D) on the bases BD, Br (the moments' or the sub-samples'), spin rz."""
+        if self.kind == "arc":
+            # The shapes are normalised over the moments (basis_D), evaluated at BD's times.
+            xs = BD[:, 1]
+            f1, f2 = _arc_shapes(self.basis_D[:, 1], cD[4, 0], xs)
+            D = BD[:, :1] * cD[0] + xs[:, None] * cD[1] + f1[:, None] * cD[2] + f2[:, None] * cD[3]
+        else:
+            D = BD @ cD
+        return jnp.concatenate([Br @ cr, rz[:, None]], axis=-1), D
+
     def poses(self, cD: Float[Array, "K 3"], cr: Float[Array, "Kr 2"]):
         """(r (N, 3), D (N, 3)) from the coefficients."""
-        if self.kind == "arc":
-            one, x = self.basis_D[:, :1], self.basis_D[:, 1]
-            f1, f2 = _arc_shapes(x, cD[4, 0])
-            D = one * cD[0] + x[:, None] * cD[1] + f1[:, None] * cD[2] + f2[:, None] * cD[3]
-        else:
-            D = self.basis_D @ cD
-        rxy = self.basis_r @ cr
-        return jnp.concatenate([rxy, self.rz[:, None]], axis=-1), D
+        return self._evaluate(cD, cr, self.basis_D, self.basis_r, self.rz)
 
     def sub_poses(self, cD: Float[Array, "K 3"], cr: Float[Array, "Kr 2"]):
         """(r (M, 3), D (M, 3)) at the exposure's sub-sample times.
@@ -149,15 +153,7 @@ class PathModel(eqx.Module):
         absorb into the moments. "free" poses are interpolated linearly between moments
         (`render.sample_matrix`), as the renderer does from per-moment poses.
         """
-        if self.kind == "arc":
-            x, xs = self.basis_D[:, 1], self.sub_basis_D[:, 1]
-            f1, f2 = _arc_shapes(x, cD[4, 0], xs)
-            one = self.sub_basis_D[:, :1]
-            D = one * cD[0] + xs[:, None] * cD[1] + f1[:, None] * cD[2] + f2[:, None] * cD[3]
-        else:
-            D = self.sub_basis_D @ cD
-        rxy = self.sub_basis_r @ cr
-        return jnp.concatenate([rxy, self.sub_rz[:, None]], axis=-1), D
+        return self._evaluate(cD, cr, self.sub_basis_D, self.sub_basis_r, self.sub_rz)
 
     def fit_coefficients(self, r: Float[Array, "N 3"], D: Float[Array, "N 3"]):
         """Least-squares coefficients that best reproduce a given per-moment path.
@@ -170,29 +166,39 @@ class PathModel(eqx.Module):
         cr = jnp.linalg.lstsq(self.basis_r, jnp.asarray(r)[:, :2])[0]
         if self.kind != "arc":
             return jnp.linalg.lstsq(self.basis_D, D)[0], cr
+        return _fit_arc(self.basis_D, D), cr
 
-        def for_span(s):
-            f1, f2 = _arc_shapes(self.basis_D[:, 1], s)
-            A = jnp.stack([self.basis_D[:, 0], self.basis_D[:, 1], f1, f2], axis=-1)
-            coef = jnp.linalg.lstsq(A, D)[0]
-            return coef, jnp.sum((A @ coef - D) ** 2)
 
-        spans = jnp.asarray(_ARC_SPANS, D.dtype)
-        j = jnp.argmin(jax.vmap(for_span)(spans)[1])
-        lo, hi = spans[jnp.maximum(j - 1, 0)], spans[jnp.minimum(j + 1, spans.size - 1)]
-        g = (np.sqrt(5.0) - 1.0) / 2.0
+@jax.jit
+def _fit_arc(basis_D: Float[Array, "N K"], D: Float[Array, "N 3"]) -> Float[Array, "K 3"]:
+    """The arc's coefficients (the `PathModel` layout) closest to the moments D.
 
-        def golden(_, ab):
-            a, b = ab
-            c, d = b - g * (b - a), a + g * (b - a)
-            left = for_span(c)[1] < for_span(d)[1]
-            return jnp.where(left, a, c), jnp.where(left, d, b)
+    Jitted: eagerly, the grid and the golden-section loop cost ~0.6 s a call (the fit
+    builds an arc start for every dot).
+    """
+    one, x = basis_D[:, 0], basis_D[:, 1]
 
-        lo, hi = jax.lax.fori_loop(0, 40, golden, (lo, hi))
-        s_best = 0.5 * (lo + hi)
-        coef = for_span(s_best)[0]
-        cD = jnp.zeros((self.basis_D.shape[1], 3), D.dtype)
-        return cD.at[:4].set(coef).at[4, 0].set(s_best), cr
+    def for_span(s):
+        f1, f2 = _arc_shapes(x, s)
+        A = jnp.stack([one, x, f1, f2], axis=-1)
+        coef = jnp.linalg.lstsq(A, D)[0]
+        return coef, jnp.sum((A @ coef - D) ** 2)
+
+    spans = jnp.asarray(_ARC_SPANS, D.dtype)
+    j = jnp.argmin(jax.vmap(for_span)(spans)[1])
+    lo, hi = spans[jnp.maximum(j - 1, 0)], spans[jnp.minimum(j + 1, spans.size - 1)]
+    g = (np.sqrt(5.0) - 1.0) / 2.0
+
+    def golden(_, ab):
+        a, b = ab
+        c, d = b - g * (b - a), a + g * (b - a)
+        left = for_span(c)[1] < for_span(d)[1]
+        return jnp.where(left, a, c), jnp.where(left, d, b)
+
+    lo, hi = jax.lax.fori_loop(0, 40, golden, (lo, hi))
+    s_best = 0.5 * (lo + hi)
+    cD = jnp.zeros((basis_D.shape[1], 3), D.dtype)
+    return cD.at[:4].set(for_span(s_best)[0]).at[4, 0].set(s_best)
 
 
 def make_path_model(
