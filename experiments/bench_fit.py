@@ -5,11 +5,11 @@ known truth), its dots detected and their problems prepared as `pipeline.fit_cap
 (`jaxblur.detect`, `jaxblur.fit.prepare_problem`: one crop size, one substep count), every
 method started from the same initial path. Timed after compilation, side by side:
 
-- what `jaxblur fit` runs for a dot: the four starts racing at degree 2 (two of them from
-  monocular fits), the winner's higher degrees and the arc (`pipeline._multistart`): the
-  headline, fit_s_per_target;
+- what `jaxblur fit` runs for a dot: the two view starts (each from a monocular fit)
+  racing at degree 2, the winner's higher degrees and the arc (`pipeline._multistart`,
+  default `starts=2`): the headline, fit_s_per_target;
 - `fit.solve` with the default `FitConfig` from the streak-end start alone (one of those
-  four; its steps are median_steps), and the same `solve` with
+  pipeline's starts; its steps are median_steps), and the same `solve` with
   `FitConfig(solver="jaxopt")`;
 - one fixed least-squares problem (poly path of degree 3), solved by
   1. `fit.solve`, Jacobian through the renderer's block-structured custom_jvp and windowed
@@ -25,7 +25,7 @@ method started from the same initial path. Timed after compilation, side by side
     python experiments/bench_fit.py            # 3 dots, 15 px of blur, 16 moments
     python experiments/bench_fit.py --quick    # 1 dot fitted, 6 px, 8 moments, scipy capped
 
-The last printed line is one JSON object: fit_s_per_target (four starts), compile_s,
+The last printed line is one JSON object: fit_s_per_target (default starts), compile_s,
 median_steps (of one default fit), single_start_s_per_target, multistart_median_steps
 (summed over every fit a dot gets: the race, the monocular fits, the winner's stages),
 vs_scipy and vs_generic (time ratios against "block"; with scipy capped, as in --quick,
@@ -254,8 +254,8 @@ def main(argv: list[str] | None = None) -> dict:
             **extra,
         }
 
-    # The headline: what `jaxblur fit` runs for each dot, the default fit from four starts
-    # (`pipeline._multistart`, steps summed over the starts).
+    # The headline: what `jaxblur fit` runs for each dot, the default fit from its default
+    # starts (`pipeline._multistart`, steps summed over the starts and monocular fits).
     def pipeline_fit(k):
         steps = []
 
@@ -275,9 +275,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     _, first = _timed(pipeline_fit, 0)
     runs = [_timed(pipeline_fit, j) for j in range(k)]
-    record(
-        "fit_capture (4 starts)", runs, first - runs[0][1], lambda r: int(r.steps), lambda r: r.D
-    )
+    record("fit_capture (default)", runs, first - runs[0][1], lambda r: int(r.steps), lambda r: r.D)
 
     # One start: fit.solve with the default config; and jaxopt through the same `solve`
     # (same config, same staging, same uncertainty step).
@@ -337,7 +335,7 @@ def main(argv: list[str] | None = None) -> dict:
         + ("" if rows["scipy trf, NumPy port"]["converged"] else " (capped: not converged)")
     )
     head, block = rows["solve (default)"], rows["LM, block custom_jvp"]["fit_s"]
-    multi = rows["fit_capture (4 starts)"]
+    multi = rows["fit_capture (default)"]
     figures = {
         "fit_s_per_target": multi["fit_s"],
         "compile_s": multi["compile_s"],

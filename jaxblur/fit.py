@@ -421,13 +421,39 @@ def initial_params(problem: FitProblem) -> Float[Array, "P"]:
     return _pack(problem.cD0, problem.cr0, problem.phot0, problem)
 
 
+# LM also stops when an accepted step lowers χ² by less than this (see `_StallingLM`).
+_CHI2_STALL = 0.01
+
+
+class _StallingLM(optx.LevenbergMarquardt):
+    """optimistix's Levenberg–Marquardt that also stops once an accepted step lowers χ² by
+    less than `_CHI2_STALL`.
+
+    Its Cauchy test asks every one of thousands of whitened pixel residuals to settle to
+    `atol`. On a flat valley (degree 6 on a 3 px streak) LM instead alternates between two
+    points across the valley floor: each step accepted, residuals moving by ~0.1 in L2,
+    χ² lower by ~1e-4, for all 100 steps (measured). A χ² change of 0.01 moves no
+    parameter by more than 0.1 of its standard error, so stopping there costs nothing;
+    a fit still descending (χ² lower by ~1 a step, as out of a poor basin) goes on.
+    """
+
+    def step(self, fn, y, args, options, state, tags):
+        y, new, aux = super().step(fn, y, args, options, state, tags)
+        # A rejected step keeps f_info (no change); the first compares against zeros
+        # (a rise): neither counts as a stall.
+        before = jnp.sum(state.f_info.residual**2)
+        after = jnp.sum(new.f_info.residual**2)
+        stalled = (after < before) & (before - after < _CHI2_STALL)
+        return y, eqx.tree_at(lambda s: s.terminate, new, new.terminate | stalled), aux
+
+
 def _solve_z(problem: FitProblem, config: FitConfig):
     z0 = initial_params(problem)
     if config.solver == "optimistix":
         # Normal equations with Cholesky: the damped JᵀJ + λI is well conditioned after
         # the parameter scaling, and is ~2× faster per step here than QR of the stacked
         # (J; √λ I) that optimistix uses by default.
-        solver = optx.LevenbergMarquardt(
+        solver = _StallingLM(
             rtol=config.rtol, atol=config.atol, linear_solver=lx.Normal(lx.Cholesky())
         )
         sol = optx.least_squares(

@@ -253,18 +253,66 @@ def _second_wins(a: FitResult, b: FitResult) -> bool:
 
 
 STARTS = (1, 2, 4)
+# With the two view starts (starts=2), a dot whose best race fit leaves residuals above this
+# multiple of the noise (χ²/n > 1.56) is raced again from the two stereo starts: the view
+# starts' winners measured 0.97–1.09 σ at degree 2 on Table 1's 30 captures, and a monocular
+# fit that went astray (3 px seed 4, left view: 5.6 σ, 4.5 mm off) is far above it.
+FALLBACK_RMS = 1.25
 
 
-def _multistart(prep: PreparedCapture, ks: list[int], run, starts: int = 4) -> list[FitResult]:
-    """Fit dots `ks` of a prepared capture from `starts` starts each; keep the smallest AIC.
+def _race(prep, ks, run, lowest, which, best=None, best_problem=None):
+    """Race dots `ks` from the starts named in `which` ("ends", "depth", "left", "right";
+    see `_multistart`) at degrees `lowest`: the winning fit and problem of each dot.
+    `best`/`best_problem`: earlier winners to race against (raced first: a later start
+    wins an AIC tie, `_second_wins`)."""
+    first = [prep.problems[k] for k in ks]
+    cands = []
+    for name in which:
+        if name == "ends":
+            cands.append(first)
+        elif name == "depth":
+            cands.append([prep.alternatives[k] for k in ks])
+        else:
+            c = ("left", "right").index(name)
+            mono = run([monocular(p, c, prep.capture.rig) for p in first], arc=False)
+            cands.append(
+                [
+                    prep.problem_for(
+                        k,
+                        np.asarray(m.r),
+                        _view_start(prep.capture, prep.targets[k], np.asarray(m.D), c),
+                    )
+                    for k, m in zip(ks, mono, strict=True)
+                ]
+            )
+    fits = [run(ps, lowest, arc=False) for ps in cands]
+    if best is None:
+        best, best_problem, cands, fits = list(fits[0]), list(cands[0]), cands[1:], fits[1:]
+    for ps, rs in zip(cands, fits, strict=True):
+        for j, (p, r) in enumerate(zip(ps, rs, strict=True)):
+            if _second_wins(best[j], r):
+                best[j], best_problem[j] = r, p
+    return best, best_problem
 
-    The starts: the streak-end path; its constant-depth variant; and, for each camera,
-    the path of a fit to that camera's crop alone (`fit.monocular`) put at constant depth
-    (`_view_start`). A straight stereo start can pair the moments of the two views wrongly
-    (the two images are each explained, but the depth trend is reversed or folded), a
-    local minimum that no small perturbation leaves; one view alone has no pairing to get
-    wrong, and its path is a start from which the stereo fit only has the depth to find.
-    `starts` = 1 keeps only the first, 2 the first two (faster, less robust).
+
+def _fits_badly(r: FitResult) -> bool:
+    return not (bool(r.converged) and float(r.residual_rms) <= FALLBACK_RMS * float(r.noise_sigma))
+
+
+def _multistart(prep: PreparedCapture, ks: list[int], run, starts: int = 2) -> list[FitResult]:
+    """Fit dots `ks` of a prepared capture from several starts each; keep the smallest AIC.
+
+    The starts: for each camera, the path of a fit to that camera's crop alone
+    (`fit.monocular`) put at constant depth (`_view_start`); the streak-end path; its
+    constant-depth variant. A straight stereo start can pair the moments of the two views
+    wrongly (the two images are each explained, but the depth trend is reversed or
+    folded), a local minimum that no small perturbation leaves; one view alone has no
+    pairing to get wrong, and its path is a start from which the stereo fit only has the
+    depth to find. `starts` = 2 (default): the two view starts, and the two stereo starts
+    only for a dot whose best view start fits badly (not converged, or residual RMS above
+    `FALLBACK_RMS` σ). On Table 1's 30 captures a stereo start never won the race (AIC
+    27–79 000 above the best view start) and costs ~10 % of a dot's steps. 4: all four
+    always; 1: the streak-end start alone (fastest, fails on short or folded streaks).
 
     With the default degree="auto", the starts race at the lowest candidate degree and
     only the winner goes on to the higher ones (`fit.solve(degrees=, best=)`): on Table
@@ -279,32 +327,28 @@ def _multistart(prep: PreparedCapture, ks: list[int], run, starts: int = 4) -> l
     cfg = prep.config or FitConfig()
     race = cfg.path == "poly" and cfg.degree == "auto"
     lowest = [min(cfg.degrees)] if race else None
-    rig = prep.capture.rig
-    first = [prep.problems[k] for k in ks]
-    cands = [first] + ([[prep.alternatives[k] for k in ks]] if starts >= 2 else [])
-    fits = [run(ps, lowest, arc=False) for ps in cands]
-    for c in (0, 1) if starts == 4 else ():
-        mono = run([monocular(p, c, rig) for p in first], arc=False)
-        cands.append(
-            [
-                prep.problem_for(
-                    k,
-                    np.asarray(m.r),
-                    _view_start(prep.capture, prep.targets[k], np.asarray(m.D), c),
-                )
-                for k, m in zip(ks, mono, strict=True)
-            ]
+    which = {1: ("ends",), 2: ("left", "right"), 4: ("ends", "depth", "left", "right")}
+    best, best_problem = _race(prep, ks, run, lowest, which[starts])
+    bad = [j for j, b in enumerate(best) if _fits_badly(b)] if starts == 2 else []
+    if bad:
+        # The stereo starts, for the dots that neither view start fits (a monocular fit
+        # gone astray in both views); no warning: the result is judged on its own.
+        more, more_problem = _race(
+            prep,
+            [ks[j] for j in bad],
+            run,
+            lowest,
+            ("ends", "depth"),
+            best=[best[j] for j in bad],
+            best_problem=[best_problem[j] for j in bad],
         )
-        fits.append(run(cands[-1], lowest, arc=False))
-    best, best_problem = list(fits[0]), list(cands[0])
-    for ps, rs in zip(cands[1:], fits[1:], strict=True):
-        for j, (p, r) in enumerate(zip(ps, rs, strict=True)):
-            if _second_wins(best[j], r):
-                best[j], best_problem[j] = r, p
+        for j, r, p in zip(bad, more, more_problem, strict=True):
+            best[j], best_problem[j] = r, p
     if race:
         higher = [d for d in sorted(set(cfg.degrees)) if d > lowest[0]]
         best = run(best_problem, higher, best)  # then the arc, with `config.arc`
     # Report the streak-end path as the initial path (the contract's initial_moments).
+    first = [prep.problems[k] for k in ks]
     return [dataclasses.replace(b, r0=p.r0, D0=p.D0) for b, p in zip(best, first, strict=True)]
 
 
@@ -315,12 +359,13 @@ def fit_capture(
     moments: int | None = None,
     batch: bool = False,
     progress: bool = True,
-    starts: int = 4,
+    starts: int = 2,
 ) -> tuple[list[FittedTarget], list[dict]]:
     """Detect, match and fit every dot of a capture (`prepare_capture`, then the fits).
 
-    Each dot is fitted from `starts` starts (4, 2 or 1; see `_multistart`) and the fit
-    with the smallest AIC is kept. Returns (fitted targets, skipped targets with
+    Each dot is fitted from `starts` starts (2: the two view starts, with the stereo
+    starts as a fallback; 4: all four; 1: the streak-end start; see `_multistart`) and
+    the fit with the smallest AIC is kept. Returns (fitted targets, skipped targets with
     reasons). `batch=True` fits all dots at once with `fit.fit_batch` (vmapped, sharded
     over devices); otherwise one by one with a progress bar. A fit that did not converge
     warns and keeps `converged=False`.
@@ -456,9 +501,10 @@ def _add_common(p: argparse.ArgumentParser):
     p.add_argument(
         "--starts",
         type=int,
-        default=4,
+        default=2,
         choices=STARTS,
-        help="starts per dot: 4 (default, robust), 2 or 1 (faster; see README)",
+        help="starts per dot: 2 (default: the two view starts), 4 (also both stereo "
+        "starts, always) or 1 (the streak-end start alone, fastest); see README",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
