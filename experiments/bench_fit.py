@@ -259,11 +259,9 @@ def main(argv: list[str] | None = None) -> dict:
     def pipeline_fit(k):
         steps = []
 
-        def run(ps, degrees=None, best=None, arc=None):
+        def run(ps, degrees=None, best=None, **kw):
             best = [None] * len(ps) if best is None else best
-            out = [
-                solve(p, degrees=degrees, best=b, arc=arc) for p, b in zip(ps, best, strict=True)
-            ]
+            out = [solve(p, degrees=degrees, best=b, **kw) for p, b in zip(ps, best, strict=True)]
             # A continued fit's steps include those of the fit it continued.
             steps.extend(
                 int(r.steps) - int(b.steps if b else 0) for r, b in zip(out, best, strict=True)

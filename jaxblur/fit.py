@@ -513,47 +513,42 @@ def _uncertainty(z, problem: FitProblem, key):
     L = V * jnp.sqrt(jnp.clip(ev, 0.0))
     e = jax.random.normal(key, (512, 3 * n), dtype=z.dtype) @ L.T
     crlb = jnp.mean(jnp.linalg.norm(e.reshape(512, n, 3), axis=-1))
+    return D_cov, D_sd, crlb
+
+
+def _image_fit(z, problem: FitProblem):
+    """χ² of the image residuals and their RMS in gray levels (the whitening undone)."""
     res = residuals(z, problem)
-    npx = sum(problem.observed[c].size for c in range(2))
-    # RMS of the image residuals in gray levels (undo the whitening).
+    n0 = problem.observed[0].size
+    npx = n0 + problem.observed[1].size
     rms = jnp.sqrt(
         jnp.mean(
-            jnp.concatenate(
-                [
-                    (res[: problem.observed[0].size] * problem.sigma[0]),
-                    res[problem.observed[0].size : npx] * problem.sigma[1],
-                ]
-            )
-            ** 2
+            jnp.concatenate([res[:n0] * problem.sigma[0], res[n0:npx] * problem.sigma[1]]) ** 2
         )
     )
-    return D_cov, D_sd, crlb, rms
-
-
-def _image_chi2(z, problem: FitProblem):
-    res = residuals(z, problem)
-    npx = problem.observed[0].size + problem.observed[1].size
-    return jnp.sum(res[:npx] ** 2)
+    return jnp.sum(res[:npx] ** 2), rms
 
 
 def _fit_one(problem: FitProblem, config: FitConfig) -> FitResult:
+    """LM on one problem; the uncertainty fields are NaN until `_bound` fills them."""
     z, steps, ok = _solve_z(problem, config)
-    D_cov, D_sd, crlb, rms = _uncertainty(z, problem, jax.random.PRNGKey(0))
     cD, cr, ph = _unpack(z, problem)
     r, D = problem.path.poses(cD, cr)
     r_sub, D_sub = problem.path.sub_poses(cD, cr)
     K = problem.cD0.shape[0]
     free_orders = jnp.sum(problem.pin[: 3 * K : 3] == 0)
     degree = -1 if problem.path.kind == "arc" else free_orders - 1
-    chi2 = _image_chi2(z, problem)
+    chi2, rms = _image_fit(z, problem)
+    n = problem.path.moments
+    nan = jnp.full((), jnp.nan, z.dtype)
     return FitResult(
         r=r,
         D=D,
         r_sub=r_sub,
         D_sub=D_sub,
-        D_cov=D_cov,
-        D_sd=D_sd,
-        crlb_mm=crlb,
+        D_cov=jnp.full((n, 3, 3), nan),
+        D_sd=jnp.full((n, 3), nan),
+        crlb_mm=nan,
         photometry=ph,
         residual_rms=rms,
         noise_sigma=jnp.mean(problem.sigma),
@@ -581,8 +576,21 @@ def _without_offsets(problem: FitProblem) -> FitProblem:
     )
 
 
+def _bound(problem: FitProblem, result: FitResult) -> FitResult:
+    """`result` with its Fisher covariance and Cramér–Rao prediction (`_uncertainty`), for
+    the problem (path model and pins) it was fitted on."""
+    D_cov, D_sd, crlb = _uncertainty(result.params, problem, jax.random.PRNGKey(0))
+    return dataclasses.replace(result, D_cov=D_cov, D_sd=D_sd, crlb_mm=crlb)
+
+
 _solve_jit = eqx.filter_jit(_fit_one)
 _batch_jit = eqx.filter_jit(jax.vmap(_fit_one, in_axes=(0, None)))
+# The uncertainty is a separate compilation, run once on the fit that is kept: a
+# Jacobian, two eigendecompositions and a Monte Carlo, ~15 ms on a 10 px dot, which the
+# staged fits (up to four stages, and the pipeline's monocular and race fits) would
+# otherwise pay at every stage.
+_bound_jit = eqx.filter_jit(_bound)
+_bound_batch = eqx.filter_jit(jax.vmap(_bound))
 
 
 def _layout_pins(path: PathModel, K: int, Kr: int) -> Array:
@@ -643,29 +651,41 @@ def _warm(problem: FitProblem, result: FitResult) -> FitProblem:
     return dataclasses.replace(problem, cD0=cD, cr0=cr, phot0=ph)
 
 
+def _degree_pins(problem: FitProblem, result: FitResult) -> Array:
+    """The pins of the polynomial stage that produced `result` (its `degree`; batched or not)."""
+    K = problem.cD0.shape[-2]
+    Kr = problem.cr0.shape[-2]
+    orders = jnp.asarray(np.concatenate([np.repeat(np.arange(K), 3), np.full(2 * Kr + 4, -1)]))
+    return jnp.where(orders > result.degree[..., None], _PIN, 0.0)
+
+
 def _staged(
     run,
+    bound,
     problem: FitProblem,
     config: FitConfig,
     degrees: Sequence[int] | None = None,
     best: FitResult | None = None,
     arc: bool | None = None,
+    uncertainty: bool = True,
 ) -> FitResult:
     """Fit the candidate degrees in turn, each warm-started from the last; stop at the
     first degree whose AIC is no better than the best so far; then (`arc`, default
     `config.arc`) the arc from the best; keep the smallest AIC.
 
-    `run` solves one stage (a single or a vmapped problem); the selection is elementwise,
-    so the same code serves `solve` and `fit_batch` (a batch stops when none of its
-    problems improved; the others keep their best). `degrees` overrides
-    `config.degrees` without recompiling (they are not read inside the jit); `best` is a
-    fit of this problem to continue from (its stages' steps are counted).
+    `run` solves one stage (a single or a vmapped problem), `bound` adds the uncertainty
+    to a result (`_bound`, single or vmapped), for the kept fit only (`uncertainty`); the
+    selection is elementwise, so the same code serves `solve` and `fit_batch` (a batch
+    stops when none of its problems improved; the others keep their best). `degrees`
+    overrides `config.degrees` without recompiling (they are not read inside the jit);
+    `best` is a fit of this problem to continue from (its stages' steps are counted).
     Stopping early: on Table 1's 29 captures × 4 starts, a degree that did not improve on
     the last never led to a better AIC at the next, and skipping it saves the longest
     stages (degree 6 often runs to `max_steps` when degree 4 already fits).
     """
     if config.path != "poly" or config.degree != "auto":
-        return run(problem, config)
+        res = run(problem, config)
+        return bound(problem, res) if uncertainty else res
     degrees = sorted(set(config.degrees if degrees is None else degrees))
     total_steps = 0 if best is None else best.steps
     active = None if best is None else jnp.ones(best.aic.shape, bool)
@@ -685,10 +705,18 @@ def _staged(
         # Warm start: the next stage begins where this one ended (the orders it adds at
         # the values they had, pinned, in this stage: 0 for a straight start).
         problem = _warm(problem, res)
+    poly = dataclasses.replace(problem, pin=_degree_pins(problem, best))
     if (config.arc if arc is None else arc) and problem.cD0.shape[-2] >= ARC_ROWS:
-        res = run(_as_arc(problem, best), config)
+        arc_problem = _as_arc(problem, best)
+        res = run(arc_problem, config)
         total_steps = total_steps + res.steps
-        best = _where(res.aic < best.aic + ARC_AIC_MARGIN, res, best)
+        keep = res.aic < best.aic + ARC_AIC_MARGIN
+        if uncertainty:  # each kept fit's bound on its own model (both, in a mixed batch)
+            res = bound(arc_problem, res) if bool(jnp.any(keep)) else res
+            best = bound(poly, best) if not bool(jnp.all(keep)) else best
+        best = _where(keep, res, best)
+    elif uncertainty:
+        best = bound(poly, best)
     return dataclasses.replace(best, steps=total_steps)
 
 
@@ -699,6 +727,7 @@ def solve(
     degrees: Sequence[int] | None = None,
     best: FitResult | None = None,
     arc: bool | None = None,
+    uncertainty: bool = True,
 ) -> FitResult:
     """Fit one target: LM from the problem's initial path, then the Fisher covariance.
 
@@ -708,8 +737,12 @@ def solve(
     lowest, to compare starts cheaply), `best` continues from an earlier fit of the same
     problem (e.g. that comparison's winner), both without recompiling; `arc` overrides
     `config.arc` (the arc is one more compilation: a new path model).
+    `uncertainty=False` skips the covariance (D_cov, D_sd and crlb_mm are NaN): for fits
+    that only start or compare others.
     """
-    return _staged(_solve_jit, _without_offsets(problem), config, degrees, best, arc)
+    return _staged(
+        _solve_jit, _bound_jit, _without_offsets(problem), config, degrees, best, arc, uncertainty
+    )
 
 
 def fit_target(
@@ -750,13 +783,14 @@ def fit_batch(
     degrees: Sequence[int] | None = None,
     best: FitResult | None = None,
     arc: bool | None = None,
+    uncertainty: bool = True,
 ) -> FitResult:
     """Fit a stacked batch of problems (`stack_problems`), vmapped and sharded over devices.
 
     The batch axis is split over `devices` (default: all of `jax.devices()`, across hosts
     when `jax.distributed` is initialised) with a `NamedSharding`; the batch is padded to a
     multiple of the device count and the padding dropped from the result. `degrees`,
-    `best` (a stacked result of the same batch) and `arc` are as for `solve`.
+    `best` (a stacked result of the same batch), `arc` and `uncertainty` are as for `solve`.
     """
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
@@ -774,5 +808,5 @@ def fit_batch(
     mesh = Mesh(np.array(devices), ("batch",))
     shard = NamedSharding(mesh, PartitionSpec("batch"))
     problems = jax.device_put(problems, shard)
-    out = _staged(_batch_jit, problems, config, degrees, best, arc)
+    out = _staged(_batch_jit, _bound_batch, problems, config, degrees, best, arc, uncertainty)
     return jax.tree.map(lambda x: x[:b], out)

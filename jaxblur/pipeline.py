@@ -274,7 +274,9 @@ def _race(prep, ks, run, lowest, which, best=None, best_problem=None):
             cands.append([prep.alternatives[k] for k in ks])
         else:
             c = ("left", "right").index(name)
-            mono = run([monocular(p, c, prep.capture.rig) for p in first], arc=False)
+            mono = run(
+                [monocular(p, c, prep.capture.rig) for p in first], arc=False, uncertainty=False
+            )
             cands.append(
                 [
                     prep.problem_for(
@@ -285,7 +287,8 @@ def _race(prep, ks, run, lowest, which, best=None, best_problem=None):
                     for k, m in zip(ks, mono, strict=True)
                 ]
             )
-    fits = [run(ps, lowest, arc=False) for ps in cands]
+    # The race's fits are final only when there are no higher stages (`lowest` None).
+    fits = [run(ps, lowest, arc=False, uncertainty=lowest is None) for ps in cands]
     if best is None:
         best, best_problem, cands, fits = list(fits[0]), list(cands[0]), cands[1:], fits[1:]
     for ps, rs in zip(cands, fits, strict=True):
@@ -319,8 +322,9 @@ def _multistart(prep: PreparedCapture, ks: list[int], run, starts: int = 2) -> l
     1's 29 captures the start with the lowest χ² at degree 2 was always the one whose
     full staged fit had the lowest AIC, and the higher-degree stages are the long ones.
     The winner alone gets the arc stage (`FitConfig.arc`), as do fits from one start.
-    `run(problems, degrees=None, best=None, arc=None)` fits a list of problems (one by
-    one, or as one batch; the keywords as for `fit.solve`) and returns their results.
+    `run(problems, degrees=None, best=None, **kw)` fits a list of problems (one by one,
+    or as one batch; the keywords as for `fit.solve`: `arc`, `uncertainty`) and returns
+    their results. The monocular and race fits skip the uncertainty.
     """
     if starts not in STARTS:
         raise ValueError(f"`starts={starts!r}` must be one of {STARTS}")
@@ -380,10 +384,10 @@ def fit_capture(
     fitted = []
     if batch:
 
-        def run(ps, degrees=None, best=None, arc=None):
+        def run(ps, degrees=None, best=None, **kw):
             if best is not None:
                 best = jax.tree.map(lambda *xs: jnp.stack(xs), *best)
-            res = fit_batch(stack_problems(ps), config, degrees=degrees, best=best, arc=arc)
+            res = fit_batch(stack_problems(ps), config, degrees=degrees, best=best, **kw)
             return [jax.tree.map(lambda x, k=k: x[k], res) for k in range(len(ps))]
 
         t0 = time.perf_counter()
@@ -395,10 +399,10 @@ def fit_capture(
     else:
         bar = _Progress(len(problems), "fitting dots", progress)
 
-        def run(ps, degrees=None, best=None, arc=None):
+        def run(ps, degrees=None, best=None, **kw):
             best = [None] * len(ps) if best is None else best
             return [
-                solve(p, config, degrees=degrees, best=b, arc=arc)
+                solve(p, config, degrees=degrees, best=b, **kw)
                 for p, b in zip(ps, best, strict=True)
             ]
 

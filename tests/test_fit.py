@@ -178,6 +178,17 @@ def test_uncertainty_is_consistent(fits):
         assert 0.8 <= float(res.residual_rms) / float(res.noise_sigma) <= 1.3
 
 
+def test_uncertainty_false_skips_only_the_uncertainty(scene, fits):
+    """`solve(uncertainty=False)` (the pipeline's monocular and race fits) is the same fit
+    with D_cov, D_sd and crlb_mm left NaN."""
+    _, problems, _, _, _ = scene
+    bare = solve(problems[0], uncertainty=False)
+    np.testing.assert_allclose(np.asarray(bare.D), np.asarray(fits[0].D), atol=1e-12, rtol=0)
+    assert int(bare.steps) == int(fits[0].steps) and float(bare.aic) == float(fits[0].aic)
+    assert np.isnan(float(bare.crlb_mm)) and np.all(np.isnan(np.asarray(bare.D_sd)))
+    assert np.all(np.isnan(np.asarray(bare.D_cov)))
+
+
 def test_jaxopt_agrees_with_optimistix(scene, fits):
     _, problems, _, _, _ = scene
     res = solve(problems[0], FitConfig(solver="jaxopt"))
