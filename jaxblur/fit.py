@@ -401,9 +401,16 @@ def residuals(
     r_sub, D_sub = problem.path.sub_poses(cD, cr)
     out = []
     for c in range(2):
-        cov = mean_coverage(problem.crops[c], problem.target, r_sub, D_sub, jacobian=jacobian)
-        model = ph[c, 0] + ph[c, 1] * cov
-        out.append(((problem.observed[c] - model) * problem.weight[c]).ravel())
+
+        def model(c=c):
+            cov = mean_coverage(problem.crops[c], problem.target, r_sub, D_sub, jacobian=jacobian)
+            return ph[c, 0] + ph[c, 1] * cov
+
+        # A camera with no weight (the other view of a `monocular` fit) is not rendered:
+        # half of each step of those fits. Under vmap (batches) `cond` evaluates both.
+        seen = jnp.any(problem.weight[c] > 0)
+        image = jax.lax.cond(seen, model, lambda c=c: jnp.zeros_like(problem.observed[c]))
+        out.append(((problem.observed[c] - image) * problem.weight[c]).ravel())
     # Smoothness prior (path="free"; weight 0 otherwise): second differences of D.
     d2 = D[2:] - 2.0 * D[1:-1] + D[:-2]
     out.append((problem.smooth_weight * d2).ravel())
