@@ -889,9 +889,12 @@ def render_smp(
 
 def substeps_for(blur_px_per_moment: float, max_step_px: float = 0.5) -> int:
     """Sub-samples per moment so that the dot moves ≤ `max_step_px` between samples,
-    rounded up to a power of two (few distinct values, so few recompilations)."""
+    rounded up to 2^k or 3·2^k (few distinct values, so few recompilations; powers of two
+    alone oversample by up to 2×, and each sub-sample is a share of every LM step)."""
     need = max(1.0, float(blur_px_per_moment) / max_step_px)
-    return int(2 ** math.ceil(math.log2(need)))
+    k = 2 ** math.floor(math.log2(need))
+    # The smallest of 1, 2, 3, 4, 6, 8, 12, … ≥ need (3k // 2 is 1 for k = 1: skipped).
+    return next(s for s in (k, 3 * k // 2, 2 * k) if s >= need)
 
 
 def _bilinear(img, uv):

@@ -316,6 +316,8 @@ def test_sample_matrix_and_substeps():
     t_sub = W @ render.moment_times(5)  # linear in t: the sub-times themselves
     np.testing.assert_allclose(t_sub, (np.arange(20) + 0.5) / 20)
     assert render.substeps_for(0.2) == 1 and render.substeps_for(1.9) == 4
+    # 2^k or 3·2^k: 1.2 px a moment needs 2.4 samples at ≤ 0.5 px: 3, not 4.
+    assert [render.substeps_for(x) for x in (0.75, 1.2, 2.1, 3.1)] == [2, 3, 6, 8]
 
 
 def test_bench_render_quick():
