@@ -8,6 +8,7 @@ the same dots saturated and a third dot cut by the image border is fitted once m
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -19,10 +20,10 @@ import pytest
 import jaxblur
 from jaxblur import synth
 from jaxblur.detect import DetectionError
-from jaxblur.fit import FitConfig, prepare_problem
+from jaxblur.fit import FitConfig, prepare_problem, solve
 from jaxblur.io import load_capture, write_capture, write_result
 from jaxblur.metrics import path_error
-from jaxblur.pipeline import fit_capture, result_dict
+from jaxblur.pipeline import _multistart, fit_capture, prepare_capture, result_dict
 from jaxblur.render import DotTarget
 
 SEED, BLUR, MOMENTS, N_TARGETS = 1, 6.0, 8, 2
@@ -225,11 +226,46 @@ def test_no_dot_found_names_the_image(run, tmp_path):
         fit_capture(load_capture(folder), progress=False)
 
 
-def test_four_starts_find_the_basin_a_straight_start_misses(tmp_path):
+def _race_log(prep, sabotage: bool):
+    """`_multistart` on dot 0 with `solve`, logging the problems each race fit started from;
+    with `sabotage`, the view starts' race fits are reported at 10 σ (as if both had gone
+    astray)."""
+    raced = []
+
+    def run(ps, degrees=None, best=None, **kw):
+        best = [None] * len(ps) if best is None else best
+        out = [solve(p, degrees=degrees, best=b, **kw) for p, b in zip(ps, best, strict=True)]
+        if degrees == [2] and kw.get("arc") is False:  # a race fit (monocular: [2, 4])
+            raced.extend(ps)
+            if sabotage and len(raced) <= 2:
+                out = [dataclasses.replace(r, residual_rms=10.0 * r.noise_sigma) for r in out]
+        return out
+
+    (res,) = _multistart(prep, [0], run)
+    return res, raced
+
+
+def test_stereo_starts_are_raced_only_when_no_view_start_fits(run):
+    """Default starts: the two view starts; the streak-end and constant-depth starts join
+    the race only for a dot whose view starts both fit badly (`FALLBACK_RMS`)."""
+    _, _, capture, _, _, _ = run
+    prep = prepare_capture(capture)
+    res, raced = _race_log(prep, sabotage=False)
+    assert len(raced) == 2 and all(p is not prep.problems[0] for p in raced)
+    res_bad, raced_bad = _race_log(prep, sabotage=True)
+    assert len(raced_bad) == 4
+    assert raced_bad[2] is prep.problems[0] and raced_bad[3] is prep.alternatives[0]
+    # Still one finished fit with its uncertainty (the kept fit's, whichever start won).
+    assert bool(res_bad.converged) and np.isfinite(float(res_bad.crlb_mm))
+    assert np.isfinite(float(res.crlb_mm))
+
+
+def test_view_starts_find_the_basin_a_straight_start_misses(tmp_path):
     """A 3 px streak of a tilted dot (seed 4): the streak-end start alone ends in a wrong
     minimum (measured: 0.61 mm off, residual RMS 3.08 against σ = 2, yet "converged"); the
-    monocular-view starts find the right one (0.053 mm, 1.06× the Cramér–Rao prediction,
-    RMS 2.01). Held: within 2× the bound and residuals at the noise level."""
+    default monocular-view starts find the right one (four starts, last landing: 0.053 mm,
+    1.06× the Cramér–Rao prediction, RMS 2.01). Held: within 2× the bound and residuals at
+    the noise level."""
     truth = synth.synthesize(tmp_path / "cap", seed=4, blur_px=3.0, n_targets=1)
     capture = load_capture(tmp_path / "cap")
     fitted, _ = fit_capture(capture, progress=False)
