@@ -96,7 +96,9 @@ class FitConfig(eqx.Module):
     solver: "optimistix" (default) or "jaxopt".
     jacobian: "block" (default): the renderer's block-structured custom_jvp and windowed
         evaluation; "generic": plain AD of the whole image (for benchmarks).
-    rtol, atol: LM's Cauchy termination on the scaled parameters.
+    rtol, atol: LM's Cauchy termination on the scaled parameters and the whitened
+        residuals; optimistix's LM also stops when an accepted step lowers χ² by less
+        than 0.01 (`_StallingLM`).
     max_steps: LM's step limit; a fit that reaches it is reported as not converged.
     """
 
@@ -439,9 +441,11 @@ class _StallingLM(optx.LevenbergMarquardt):
     Its Cauchy test asks every one of thousands of whitened pixel residuals to settle to
     `atol`. On a flat valley (degree 6 on a 3 px streak) LM instead alternates between two
     points across the valley floor: each step accepted, residuals moving by ~0.1 in L2,
-    χ² lower by ~1e-4, for all 100 steps (measured). A χ² change of 0.01 moves no
-    parameter by more than 0.1 of its standard error, so stopping there costs nothing;
-    a fit still descending (χ² lower by ~1 a step, as out of a poor basin) goes on.
+    χ² lower by ~1e-4, for all 100 steps (measured). With this test the same stage stops
+    after 11 steps, its χ² 0.11 above where the 100 steps end: since Δχ² = δᵀFδ bounds
+    each |δ_i| by √(Δχ² (F⁻¹)_ii), no parameter is more than 0.33 of its standard error
+    from that end point. A fit still descending (χ² lower by ~1 a step, as out of a poor
+    basin) goes on.
     """
 
     def step(self, fn, y, args, options, state, tags):

@@ -308,6 +308,7 @@ def _race(prep, ks, run, lowest, which, best=None, best_problem=None):
 
 
 def _fits_badly(r: FitResult) -> bool:
+    """A race winner that did not converge or leaves residuals above `FALLBACK_RMS` σ."""
     return not (bool(r.converged) and float(r.residual_rms) <= FALLBACK_RMS * float(r.noise_sigma))
 
 
