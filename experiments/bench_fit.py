@@ -8,8 +8,8 @@ method started from the same initial path. Timed after compilation, side by side
 - what `jaxblur fit` runs for a dot: the two view starts (each from a monocular fit)
   racing at degree 2, the winner's higher degrees and the arc (`pipeline._multistart`,
   default `starts=2`): the headline, fit_s_per_target;
-- `fit.solve` with the default `FitConfig` from the streak-end start alone (one of those
-  pipeline's starts; its steps are median_steps), and the same `solve` with
+- `fit.solve` with the default `FitConfig` from the streak-end start alone (the
+  `--starts 1` fit; its steps are median_steps), and the same `solve` with
   `FitConfig(solver="jaxopt")`;
 - one fixed least-squares problem (poly path of degree 3), solved by
   1. `fit.solve`, Jacobian through the renderer's block-structured custom_jvp and windowed
