@@ -637,13 +637,15 @@ def _as_arc(problem: FitProblem, result: FitResult) -> FitProblem:
     )
 
 
-def _pin_vector(problem: FitProblem, degree: int) -> Array:
-    """Pins for the Legendre position coefficients of order > degree (batched or not)."""
+def _pin_vector(problem: FitProblem, degree) -> Array:
+    """Pins for the Legendre position coefficients of order > degree: an int, or one per
+    batch member (a batched result's `degree`); batched or not."""
     K = problem.cD0.shape[-2]
     Kr = problem.cr0.shape[-2]
-    orders = np.repeat(np.arange(K), 3)
-    pin = np.concatenate([np.where(orders > degree, _PIN, 0.0), np.zeros(2 * Kr + 4)])
-    return jnp.broadcast_to(jnp.asarray(pin), problem.pin.shape)
+    # Tilt and photometry entries get order −1: never pinned.
+    orders = np.concatenate([np.repeat(np.arange(K), 3), np.full(2 * Kr + 4, -1)])
+    pin = jnp.where(orders > jnp.asarray(degree)[..., None], _PIN, 0.0)
+    return jnp.broadcast_to(pin.astype(problem.pin.dtype), problem.pin.shape)
 
 
 def _where(mask, new, old):
@@ -660,14 +662,6 @@ def _warm(problem: FitProblem, result: FitResult) -> FitProblem:
     unpack = jax.vmap(_unpack) if result.params.ndim > 1 else _unpack
     cD, cr, ph = unpack(result.params, problem)
     return dataclasses.replace(problem, cD0=cD, cr0=cr, phot0=ph)
-
-
-def _degree_pins(problem: FitProblem, result: FitResult) -> Array:
-    """The pins of the polynomial stage that produced `result` (its `degree`; batched or not)."""
-    K = problem.cD0.shape[-2]
-    Kr = problem.cr0.shape[-2]
-    orders = jnp.asarray(np.concatenate([np.repeat(np.arange(K), 3), np.full(2 * Kr + 4, -1)]))
-    return jnp.where(orders > result.degree[..., None], _PIN, 0.0)
 
 
 def _staged(
@@ -716,7 +710,7 @@ def _staged(
         # Warm start: the next stage begins where this one ended (the orders it adds at
         # the values they had, pinned, in this stage: 0 for a straight start).
         problem = _warm(problem, res)
-    poly = dataclasses.replace(problem, pin=_degree_pins(problem, best))
+    poly = dataclasses.replace(problem, pin=_pin_vector(problem, best.degree))
     if (config.arc if arc is None else arc) and problem.cD0.shape[-2] >= ARC_ROWS:
         arc_problem = _as_arc(problem, best)
         res = run(arc_problem, config)

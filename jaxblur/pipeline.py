@@ -507,7 +507,8 @@ def _add_common(p: argparse.ArgumentParser):
         "--path",
         default="poly",
         choices=["poly", "spline", "free", "arc"],
-        help="path model (poly: degree chosen per dot, then the arc if its AIC is lower)",
+        help="path model (poly: degree chosen per dot by AIC, then the arc, kept unless a "
+        "polynomial's AIC is lower by > 10)",
     )
     p.add_argument("--solver", default="optimistix", choices=["optimistix", "jaxopt"])
     p.add_argument("--max-steps", type=int, default=100, help="LM step limit")
