@@ -467,12 +467,16 @@ def _pose_natural(origin, r, D):
 
 
 def _coverage_kernel_jac(planes, ok, origin, radius, r, D):
-    """Box-edge coverage and its pose Jacobian, (S, h, w) planes → (h, w), (6, h, w).
+    """Box-edge coverage and its pose Jacobian in natural coordinates: (S, h, w) planes →
+    coverage (h, w), N (5, h, w), T5 (5, 6), with ∂cov/∂(r, D) = Σ_q N_q T5[q].
 
     Forward-mode by hand: the derivative of the coverage with respect to the plane
-    quantities (p, p_u, p_v) once per pixel, then along the five natural directions
-    (δo and the rotation ω about the target's x and y axes; the spin about its normal
-    leaves a circle unchanged, exactly), mapped to (r, D) by the per-sample T.
+    quantities (p, p_u, p_v) once per pixel, then along five natural directions: δo (3)
+    and the rotation ω about the target's x and y axes. The spin about the normal is not
+    a sixth plane: turning e and o together leaves a circle unchanged, so it is minus the
+    effect of turning o, o × ẑ, i.e. o_x N_1 − o_y N_0, folded into T5 with the rest of
+    the per-sample map to (r, D). Mapping per pixel instead (six planes, each a sum of
+    six) made this kernel 1.7× slower (7.1 against 4.2 ms, 48 samples of 44 × 44, float64).
     """
     Rm, o, T = _pose_natural(origin, r, D)
     (e0, e1, e2), k, s, valid, (mux, muy), (mvx, mvy) = _intersect_parts(planes, ok, Rm, o)
@@ -520,16 +524,13 @@ def _coverage_kernel_jac(planes, ok, origin, radius, r, D):
         -k * sig,  # δo_z: ds = −k
         sk * (e1 * sig + muy * U + mvy * V) + se2 * g_py,  # ω_x: δe = (0, e2, −e1)
         -sk * (e0 * sig + mux * U + mvx * V) - se2 * g_px,  # ω_y: δe = (−e2, 0, e0)
-        # ω_z (about the normal) turns e alone; turning e and o together changes
-        # nothing for a circle, so this is minus the effect of turning o: o × ẑ.
-        g_py * o[0] - g_px * o[1],
     )
-    # Six planes (6, S, h, w): the pixel axis stays the minor, vectorised one.
-    blk = jnp.stack(
-        [jnp.where(live, sum(n * T[q, j] for q, n in enumerate(nat)), 0.0) for j in range(6)]
-    )
+    # Five planes (5, S, h, w): the pixel axis stays the minor, vectorised one.
+    blk = jnp.stack([jnp.where(live, n, 0.0) for n in nat])
     cov = jnp.where(live, f, 0.0)
-    return jnp.mean(cov, axis=0), jnp.mean(blk, axis=1)
+    # ω_z's plane o_x N_1 − o_y N_0 (see above) goes into the rows of δo_x and δo_y.
+    T5 = jnp.stack([T[0] - o[1] * T[5], T[1] + o[0] * T[5], T[2], T[3], T[4]])
+    return jnp.mean(cov, axis=0), jnp.mean(blk, axis=1), T5
 
 
 def _coverage_kernel(planes, ok, origin, radius, r, D, edge: str):
@@ -670,9 +671,10 @@ def _chunk_size(m: int, most: int) -> int:
 def _sweep(crop: Crop, target: DotTarget, r_sub, D_sub, edge: str, *, jac=False, each=False):
     """Evaluate every sub-sample in its window and place the results in the crop.
 
-    Returns (Σ_k cov_k (H, W), J (M, 6, H, W) or None, cov (M, H, W) or None): the sum
-    over sub-samples, with jac=True each sample's pose Jacobian block, with each=True
-    each sample's coverage. A `lax.scan` over chunks of a few sub-samples keeps every
+    Returns (Σ_k cov_k (H, W), (N (M, 5, H, W), T5 (M, 5, 6)) or None, cov (M, H, W) or
+    None): the sum over sub-samples, with jac=True each sample's pose Jacobian in the
+    natural form of `_coverage_kernel_jac` (block k = Σ_q N[k, q] T5[k, q]), with
+    each=True each sample's coverage. A `lax.scan` over chunks of a few sub-samples keeps every
     intermediate of the kernel in cache and places windows in place
     (dynamic_update_slice): the gather/scatter forms of the same thing are several
     times slower on CPU.
@@ -699,9 +701,10 @@ def _sweep(crop: Crop, target: DotTarget, r_sub, D_sub, edge: str, *, jac=False,
         acc, J, C = carry
         rr, DD, ii, jj, kk = x
         pw, okw = jax.vmap(window)(ii, jj)
+        T5 = None
         if jac:
             kern = lambda p, k, r, D: _coverage_kernel_jac(p, k, origin, radius, r, D)  # noqa: E731
-            cov, blk = jax.vmap(kern)(pw, okw, rr, DD)
+            cov, blk, T5 = jax.vmap(kern)(pw, okw, rr, DD)
         else:
             kern = lambda p, k, r, D: _coverage_kernel(p, k, origin, radius, r, D, edge)  # noqa: E731
             cov = jax.vmap(kern)(pw, okw, rr, DD)
@@ -714,7 +717,7 @@ def _sweep(crop: Crop, target: DotTarget, r_sub, D_sub, edge: str, *, jac=False,
                 J = jax.lax.dynamic_update_slice(J, blk[q][None], (kk[q], z) + at)
             if each:
                 C = jax.lax.dynamic_update_slice(C, cov[q][None], (kk[q],) + at)
-        return (acc, J, C), None
+        return (acc, J, C), T5
 
     xs = (
         r_sub.reshape(n, c, 3),
@@ -725,11 +728,11 @@ def _sweep(crop: Crop, target: DotTarget, r_sub, D_sub, edge: str, *, jac=False,
     )
     init = (
         jnp.zeros((h, w), dtype),
-        jnp.zeros((m, 6, h, w), dtype) if jac else None,
+        jnp.zeros((m, 5, h, w), dtype) if jac else None,
         jnp.zeros((m, h, w), dtype) if each else None,
     )
-    (acc, J, C), _ = jax.lax.scan(body, init, xs)
-    return acc, J, C
+    (acc, J, C), T5 = jax.lax.scan(body, init, xs)
+    return acc, None if J is None else (J, T5.reshape(m, 5, 6)), C
 
 
 def _coverage_samples(crop, target, r_sub, D_sub, edge):
@@ -750,8 +753,8 @@ def sample_jacobian(
     """
     r_sub = jnp.asarray(r_sub)
     D_sub = jnp.asarray(D_sub)
-    _, J, C = _sweep(crop, target, r_sub, D_sub, "box", jac=True, each=True)
-    return C, jnp.moveaxis(J, 1, -1)
+    _, (N, T5), C = _sweep(crop, target, r_sub, D_sub, "box", jac=True, each=True)
+    return C, jnp.einsum("mqhw,mqj->mhwj", N, T5)
 
 
 def _mean_coverage_primal(crop, target, r_sub, D_sub, edge):
@@ -767,6 +770,24 @@ def _is_zero(t):
     return isinstance(t, jax.custom_derivatives.SymbolicZero)
 
 
+def _instantiate(tangents, primals):
+    """A custom_jvp rule's symbolic-zero tangents (`symbolic_zeros=True`) as arrays, to
+    pass on to `jax.jvp` (float0 for integer and boolean leaves, e.g. the crop's `ok`)."""
+
+    def inst(t, p):
+        if not _is_zero(t):
+            return t
+        if jnp.issubdtype(jnp.result_type(p), jnp.inexact):
+            return jnp.zeros_like(p)
+        return np.zeros(jnp.shape(p), jax.dtypes.float0)
+
+    return jax.tree.map(inst, tangents, primals, is_leaf=_is_zero)
+
+
+def _all_zero(tangents) -> bool:
+    return all(_is_zero(t) for t in jax.tree.leaves(tangents, is_leaf=_is_zero))
+
+
 def _mean_coverage_fast_jvp(primals, tangents):
     crop, target, r_sub, D_sub = primals
     dcrop, dtarget, dr, dD = tangents
@@ -775,33 +796,25 @@ def _mean_coverage_fast_jvp(primals, tangents):
         out = _mean_coverage_primal(crop, target, r_sub, D_sub, "box")
         tangent = jnp.zeros_like(out)
     else:
-        acc, J, _ = _sweep(crop, target, r_sub, D_sub, "box", jac=True)
+        acc, (N, T5), _ = _sweep(crop, target, r_sub, D_sub, "box", jac=True)
         out = acc / m
         dr = jnp.zeros_like(r_sub) if _is_zero(dr) else dr
         dD = jnp.zeros_like(D_sub) if _is_zero(dD) else dD
         dpose = jnp.concatenate([dr, dD], axis=-1)  # (M, 6)
-        # One contraction over (sample, pose column). Under jacfwd / vmap of this rule the
-        # blocks are primal-only, computed once; only this product carries the batch of
-        # tangents, and it becomes one matrix product (H·W, 6M) @ (6M, batch).
+        # Each sample's pose tangent in natural coordinates (M, 5), then one contraction
+        # over (sample, natural column). Under jacfwd / vmap of this rule the planes are
+        # primal-only, computed once; only these products carry the batch of tangents,
+        # and the second becomes one matrix product (H·W, 5M) @ (5M, batch).
+        dnat = jnp.einsum("mqj,mj->mq", T5, dpose)
         h, w = crop.shape
-        tangent = (dpose.reshape(-1) @ J.reshape(6 * m, h * w)).reshape(h, w) / m
+        tangent = (dnat.reshape(-1) @ N.reshape(5 * m, h * w)).reshape(h, w) / m
     # The camera and target enter through the plain forward-mode rule; with
     # symbolic_zeros their (usual) zero tangents cost nothing.
-    if not all(_is_zero(t) for t in jax.tree.leaves((dcrop, dtarget), is_leaf=_is_zero)):
-
-        def inst(t, p):
-            if not _is_zero(t):
-                return t
-            if jnp.issubdtype(jnp.result_type(p), jnp.inexact):
-                return jnp.zeros_like(p)
-            return np.zeros(jnp.shape(p), jax.dtypes.float0)  # e.g. the crop's `ok` mask
-
-        dcrop_i = jax.tree.map(inst, dcrop, crop, is_leaf=_is_zero)
-        dtarget_i = jax.tree.map(inst, dtarget, target, is_leaf=_is_zero)
+    if not _all_zero((dcrop, dtarget)):
         _, t2 = jax.jvp(
             lambda c, tg: _mean_coverage_primal(c, tg, r_sub, D_sub, "box"),
             (crop, target),
-            (dcrop_i, dtarget_i),
+            _instantiate((dcrop, dtarget), (crop, target)),
         )
         tangent = tangent + t2
     return out, tangent
