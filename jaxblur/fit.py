@@ -13,9 +13,10 @@ differences of the moments.
 Parameters are scaled before LM (position in pixels at the dot's depth, angles in 0.1 rad,
 gray levels in σ), so that one unit of each moves the image by a comparable amount.
 `optimistix.LevenbergMarquardt` (or `jaxopt.LevenbergMarquardt`) minimises Σ e². Its
-Jacobian comes from `jax.linearize` of the residuals, which goes through the renderer's
-block-structured `custom_jvp`: one vmapped 6-tangent Jacobian per sub-sample pose instead
-of one render per parameter.
+Jacobian comes from `jax.linearize` of the residuals: each camera's image has a
+`custom_jvp` (`_camera_image`) whose primal part is the image's dense Jacobian with
+respect to the parameters, assembled from the renderer's block-structured `custom_jvp`
+(one closed-form pose Jacobian per sub-sample instead of one render per parameter).
 
 Uncertainty: the Fisher information F = JᵀJ of the whitened residuals at the solution; its
 inverse is the Cramér–Rao bound on the parameters, propagated (exactly for the linear path
@@ -27,6 +28,7 @@ by a fixed-seed Monte Carlo).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import warnings
 from collections.abc import Sequence
 from typing import Literal
@@ -44,6 +46,9 @@ from .path import ARC_ROWS, PathModel, make_path_model
 from .render import (
     Crop,
     DotTarget,
+    _all_zero,
+    _instantiate,
+    _is_zero,
     make_crop,
     mean_coverage,
     substeps_for,
@@ -393,6 +398,51 @@ def _pack(cD, cr, ph, problem: FitProblem):
     )
 
 
+def _camera_model(z, problem: FitProblem, c: int, jacobian: str):
+    """Camera c's model image (gray levels) at scaled parameters z."""
+    cD, cr, ph = _unpack(z, problem)
+    r_sub, D_sub = problem.path.sub_poses(cD, cr)
+    cov = mean_coverage(problem.crops[c], problem.target, r_sub, D_sub, jacobian=jacobian)
+    return ph[c, 0] + ph[c, 1] * cov
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
+def _camera_image(z, problem: FitProblem, c: int):
+    """`_camera_model` with the dense Jacobian rule below (jacobian="block")."""
+    return _camera_model(z, problem, c, "block")
+
+
+def _camera_image_jvp(c, primals, tangents):
+    # The image's Jacobian with respect to z, dense (H, W, P), as the primal part of the
+    # rule: `jax.linearize` (at every LM step) then keeps this small matrix instead of the
+    # renderer's per-sample planes (5 M × H × W: 8× larger at 15 px of blur, 48
+    # sub-samples, 29 parameters), and the damped solves and the trust region's
+    # predictions are plain products with it. Measured there: 24 → 16 ms an LM step (the
+    # planes were copied through optimistix's loop state). The columns come from the
+    # renderer's block custom_jvp (`render.mean_coverage`).
+    z, problem = primals
+    dz, dproblem = tangents
+    out, lin = jax.linearize(lambda zz: _camera_model(zz, problem, c, "block"), z)
+    if _is_zero(dz):
+        tangent = jnp.zeros_like(out)
+    else:
+        J = jax.vmap(lin, out_axes=-1)(jnp.eye(z.shape[0], dtype=z.dtype))
+        tangent = J @ dz
+    if not _all_zero(dproblem):
+        # Derivatives with respect to the problem's data (the crops' rays in the
+        # calibration sensitivities of experiments/gradcheck.py): plain forward mode.
+        _, t2 = jax.jvp(
+            lambda q: _camera_model(z, q, c, "block"),
+            (problem,),
+            (_instantiate(dproblem, problem),),
+        )
+        tangent = tangent + t2
+    return out, tangent
+
+
+_camera_image.defjvp(_camera_image_jvp, symbolic_zeros=True)
+
+
 def residuals(
     z: Float[Array, "P"], problem: FitProblem, jacobian: str = "block"
 ) -> Float[Array, "R"]:
@@ -400,13 +450,13 @@ def residuals(
     both crops' pixels, then the smoothness prior, then the pins of inactive coefficients."""
     cD, cr, ph = _unpack(z, problem)
     r, D = problem.path.poses(cD, cr)
-    r_sub, D_sub = problem.path.sub_poses(cD, cr)
     out = []
     for c in range(2):
 
         def model(c=c):
-            cov = mean_coverage(problem.crops[c], problem.target, r_sub, D_sub, jacobian=jacobian)
-            return ph[c, 0] + ph[c, 1] * cov
+            if jacobian == "block":
+                return _camera_image(z, problem, c)
+            return _camera_model(z, problem, c, jacobian)
 
         # A camera with no weight (the other view of a `monocular` fit) is not rendered:
         # half of each step of those fits. Under vmap (batches) `cond` evaluates both.

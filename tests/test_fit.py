@@ -21,7 +21,9 @@ import sys
 import textwrap
 from pathlib import Path
 
+import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -30,7 +32,9 @@ from jaxblur.fit import (
     FitConfig,
     FitProblem,
     FitResult,
+    initial_params,
     monocular,
+    residuals,
     solve,
     stack_problems,
 )
@@ -228,6 +232,40 @@ def test_monocular_fit_finds_the_view_path(scene):
         assert np.all(np.abs(depth - float(mono.depth_ref)) < 5.0), depth
     with pytest.raises(ValueError, match="camera"):
         monocular(prob, 2, rig)
+
+
+def test_residual_jacobian_equals_plain_ad(scene):
+    """The residuals' Jacobian that LM uses (a dense per-camera matrix assembled from the
+    renderer's per-sample blocks, `fit._camera_image`) equals plain forward-mode AD of the
+    whole image (`jacobian="generic"`) with respect to the parameters, for the stereo and
+    a monocular problem, and so does the derivative with respect to the problem's data (the
+    left crop's rays, as in the calibration sensitivities of experiments/gradcheck.py)."""
+    _, problems, _, _, rig = scene
+    rng = np.random.default_rng(0)
+    for prob in (problems[0], monocular(problems[0], 1, rig)):
+        z = initial_params(prob) + 0.05 * rng.standard_normal(initial_params(prob).shape)
+        block = np.asarray(jax.jit(jax.jacfwd(residuals))(z, prob))
+        plain = np.asarray(jax.jit(jax.jacfwd(lambda z, p: residuals(z, p, "generic")))(z, prob))
+        assert np.abs(block).max() > 1.0  # the images do depend on the parameters
+        np.testing.assert_allclose(block, plain, rtol=0, atol=1e-9 * np.abs(plain).max())
+
+    prob = problems[0]
+    z = initial_params(prob)
+
+    def tangent_of(x):
+        if jnp.issubdtype(jnp.result_type(x), jnp.inexact):
+            return jnp.zeros_like(x)
+        return np.zeros(jnp.shape(x), jax.dtypes.float0)
+
+    dprob = jax.tree.map(tangent_of, prob)
+    ddirs = 1e-3 * rng.standard_normal(prob.crops[0].dirs.shape)
+    dprob = eqx.tree_at(lambda q: q.crops[0].dirs, dprob, jnp.asarray(ddirs))
+    outs = [
+        jax.jvp(lambda q, j=j: residuals(z, q, j), (prob,), (dprob,))[1]
+        for j in ("block", "generic")
+    ]
+    assert float(jnp.abs(outs[1]).max()) > 0.1
+    np.testing.assert_allclose(outs[0], outs[1], rtol=0, atol=1e-9 * float(jnp.abs(outs[1]).max()))
 
 
 # ------------------------------------------------------------------------------ batches
