@@ -169,6 +169,10 @@ class FitProblem(eqx.Module):
     depth_origin: Float[Array, "3"]
     depth_ref: Float[Array, ""]
     depth_weight: Float[Array, ""]
+    # LM's step limit for this problem, at most `FitConfig.max_steps` (data, not static:
+    # `solve(max_steps=)` lowers it without recompiling); a fit stopped by it is not
+    # converged. The optimistix solver only; jaxopt runs to `FitConfig.max_steps`.
+    step_limit: Int[Array, ""]
 
 
 class FitResult(eqx.Module):
@@ -331,6 +335,7 @@ def prepare_problem(
         depth_origin=jnp.asarray(rig.left.center),
         depth_ref=jnp.asarray(z),
         depth_weight=jnp.asarray(0.0),
+        step_limit=jnp.asarray(NO_STEP_LIMIT, jnp.int32),
     )
     return problem, S
 
@@ -482,6 +487,8 @@ def initial_params(problem: FitProblem) -> Float[Array, "P"]:
 
 # LM also stops when an accepted step lowers χ² by less than this (see `_StallingLM`).
 _CHI2_STALL = 0.01
+# `FitProblem.step_limit` of a new problem: none beyond `FitConfig.max_steps`.
+NO_STEP_LIMIT = 2**30
 
 
 class _StallingLM(optx.LevenbergMarquardt):
@@ -505,7 +512,10 @@ class _StallingLM(optx.LevenbergMarquardt):
         before = jnp.sum(state.f_info.residual**2)
         after = jnp.sum(new.f_info.residual**2)
         stalled = (after < before) & (before - after < _CHI2_STALL)
-        return y, eqx.tree_at(lambda s: s.terminate, new, new.terminate | stalled), aux
+        # The problem's own step limit (`FitProblem.step_limit`; `_solve_z` reports a fit
+        # stopped by it as not converged).
+        stop = new.terminate | stalled | (new.num_steps >= args.step_limit)
+        return y, eqx.tree_at(lambda s: s.terminate, new, stop), aux
 
 
 def _solve_z(problem: FitProblem, config: FitConfig):
@@ -525,7 +535,9 @@ def _solve_z(problem: FitProblem, config: FitConfig):
             max_steps=config.max_steps,
             throw=False,
         )
-        return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
+        steps = sol.stats["num_steps"]
+        ok = (sol.result == optx.RESULTS.successful) & (steps < problem.step_limit)
+        return sol.value, steps, ok
     with warnings.catch_warnings():
         # jaxopt ≥ 0.8.5 warns on import that it is unmaintained; it is a deliberate,
         # optional comparison solver here, and the warning would fail every run under
@@ -723,6 +735,7 @@ def _staged(
     best: FitResult | None = None,
     arc: bool | None = None,
     uncertainty: bool = True,
+    max_steps: int | None = None,
 ) -> FitResult:
     """Fit the candidate degrees in turn, each warm-started from the last; stop at the
     first degree whose AIC is no better than the best so far; then (`arc`, default
@@ -734,10 +747,15 @@ def _staged(
     stops when none of its problems improved; the others keep their best). `degrees`
     overrides `config.degrees` without recompiling (they are not read inside the jit);
     `best` is a fit of this problem to continue from (its stages' steps are counted).
+    `max_steps` lowers every stage's step limit (`FitProblem.step_limit`) without
+    recompiling.
     Stopping early: on Table 1's 29 captures × 4 starts, a degree that did not improve on
     the last never led to a better AIC at the next, and skipping it saves the longest
     stages (degree 6 often runs to `max_steps` when degree 4 already fits).
     """
+    if max_steps is not None:
+        limit = jnp.full_like(problem.step_limit, min(int(max_steps), NO_STEP_LIMIT))
+        problem = dataclasses.replace(problem, step_limit=limit)
     if config.path != "poly" or config.degree != "auto":
         res = run(problem, config)
         return bound(problem, res) if uncertainty else res
@@ -783,6 +801,7 @@ def solve(
     best: FitResult | None = None,
     arc: bool | None = None,
     uncertainty: bool = True,
+    max_steps: int | None = None,
 ) -> FitResult:
     """Fit one target: LM from the problem's initial path, then the Fisher covariance.
 
@@ -793,10 +812,20 @@ def solve(
     problem (e.g. that comparison's winner), both without recompiling; `arc` overrides
     `config.arc` (the arc is one more compilation: a new path model).
     `uncertainty=False` skips the covariance (D_cov, D_sd and crlb_mm are NaN): for fits
-    that only start or compare others.
+    that only start or compare others. `max_steps` caps each LM solve below
+    `config.max_steps` without recompiling (a capped fit is not converged; optimistix
+    only): for fits that only compare starts.
     """
     return _staged(
-        _solve_jit, _bound_jit, _without_offsets(problem), config, degrees, best, arc, uncertainty
+        _solve_jit,
+        _bound_jit,
+        _without_offsets(problem),
+        config,
+        degrees,
+        best,
+        arc,
+        uncertainty,
+        max_steps,
     )
 
 
@@ -839,13 +868,15 @@ def fit_batch(
     best: FitResult | None = None,
     arc: bool | None = None,
     uncertainty: bool = True,
+    max_steps: int | None = None,
 ) -> FitResult:
     """Fit a stacked batch of problems (`stack_problems`), vmapped and sharded over devices.
 
     The batch axis is split over `devices` (default: all of `jax.devices()`, across hosts
     when `jax.distributed` is initialised) with a `NamedSharding`; the batch is padded to a
     multiple of the device count and the padding dropped from the result. `degrees`,
-    `best` (a stacked result of the same batch), `arc` and `uncertainty` are as for `solve`.
+    `best` (a stacked result of the same batch), `arc`, `uncertainty` and `max_steps` are
+    as for `solve`.
     """
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
@@ -863,5 +894,7 @@ def fit_batch(
     mesh = Mesh(np.array(devices), ("batch",))
     shard = NamedSharding(mesh, PartitionSpec("batch"))
     problems = jax.device_put(problems, shard)
-    out = _staged(_batch_jit, _bound_batch, problems, config, degrees, best, arc, uncertainty)
+    out = _staged(
+        _batch_jit, _bound_batch, problems, config, degrees, best, arc, uncertainty, max_steps
+    )
     return jax.tree.map(lambda x: x[:b], out)

@@ -258,6 +258,13 @@ STARTS = (1, 2, 4)
 # starts' winners measured 0.97–1.09 σ at degree 2 on Table 1's 30 captures, and a monocular
 # fit that went astray (3 px seed 4, left view: 5.6 σ, 4.5 mm off) is far above it.
 FALLBACK_RMS = 1.25
+# The race's fits at the lowest degree stop after this many LM steps. On Table 1's 30
+# captures the winning start's race fit took 4–11 steps; the four losers that took more
+# than 20 (34, 52, 87 and 92 steps: a start in the wrong basin grinding on, most of such a
+# dot's time) ended 815 to 140 000 above the winner's AIC. A capped fit's χ² only bounds
+# where it would end; if it wins anyway it goes on from where it stopped (and, not
+# converged, brings in the stereo starts: `_fits_badly`).
+RACE_STEPS = 20
 
 
 def _race(prep, ks, run, lowest, which, best=None, best_problem=None):
@@ -296,8 +303,10 @@ def _race(prep, ks, run, lowest, which, best=None, best_problem=None):
                     for k, m in zip(ks, mono, strict=True)
                 ]
             )
-    # The race's fits are final only when there are no higher stages (`lowest` None).
-    fits = [run(ps, lowest, arc=False, uncertainty=lowest is None) for ps in cands]
+    # The race's fits are final only when there are no higher stages (`lowest` None);
+    # otherwise they only compare starts, and stop at RACE_STEPS (the winner goes on).
+    kw = {} if lowest is None else {"uncertainty": False, "max_steps": RACE_STEPS}
+    fits = [run(ps, lowest, arc=False, **kw) for ps in cands]
     if best is None:
         best, best_problem, cands, fits = list(fits[0]), list(cands[0]), cands[1:], fits[1:]
     for ps, rs in zip(cands, fits, strict=True):

@@ -129,6 +129,8 @@ def scene(tmp_path_factory):
         if child.poll() is None:
             child.kill()
             child.communicate()
+        if child.stdout is not None and not child.stdout.closed:
+            child.stdout.close()  # unread when the sharding test was deselected
 
 
 @pytest.fixture(scope="module")
@@ -202,13 +204,23 @@ def test_jaxopt_agrees_with_optimistix(scene, fits):
 
 
 def test_non_convergence_is_reported(scene, fits):
+    """A fit stopped by its step limit, the config's (compiled) or the problem's own
+    (`solve(max_steps=)`, data), says so and is not passed off as the full fit."""
     _, problems, true_paths, _, _ = scene
+    full = path_error(np.asarray(fits[1].D), true_paths[1])
     res = solve(problems[1], FitConfig(max_steps=2))
     assert not bool(res.converged)
     # Not a silent success either: it stopped far from where the full fit goes.
-    assert path_error(np.asarray(res.D), true_paths[1]) > 2.0 * path_error(
-        np.asarray(fits[1].D), true_paths[1]
-    )
+    assert path_error(np.asarray(res.D), true_paths[1]) > 2.0 * full
+    # The dynamic limit, on one stage (degree 2): at most 2 steps, not converged; with a
+    # limit it does not reach, the same fit as without one.
+    capped = solve(problems[1], degrees=[2], arc=False, uncertainty=False, max_steps=2)
+    assert int(capped.steps) <= 2 and not bool(capped.converged)
+    free = solve(problems[1], degrees=[2], arc=False, uncertainty=False)
+    assert bool(free.converged) and int(free.steps) > 2
+    roomy = solve(problems[1], degrees=[2], arc=False, uncertainty=False, max_steps=99)
+    assert bool(roomy.converged) and int(roomy.steps) == int(free.steps)
+    np.testing.assert_array_equal(np.asarray(roomy.D), np.asarray(free.D))
 
 
 def test_monocular_fit_finds_the_view_path(scene):
