@@ -424,14 +424,16 @@ def _camera_image_jvp(c, primals, tangents):
     # sub-samples, 29 parameters), and the damped solves and the trust region's
     # predictions are plain products with it. Measured there: 24 → 16 ms an LM step (the
     # planes were copied through optimistix's loop state). The columns come from the
-    # renderer's block custom_jvp (`render.mean_coverage`).
+    # renderer's block custom_jvp (`render.mean_coverage`); `jacfwd` rather than
+    # `linearize` + vmap: as fast, and a fit compiles ~1.5 s sooner.
     z, problem = primals
     dz, dproblem = tangents
-    out, lin = jax.linearize(lambda zz: _camera_model(zz, problem, c, "block"), z)
     if _is_zero(dz):
+        out = _camera_model(z, problem, c, "block")
         tangent = jnp.zeros_like(out)
     else:
-        J = jax.vmap(lin, out_axes=-1)(jnp.eye(z.shape[0], dtype=z.dtype))
+        model = lambda zz: (_camera_model(zz, problem, c, "block"),) * 2  # noqa: E731
+        J, out = jax.jacfwd(model, has_aux=True)(z)
         tangent = J @ dz
     if not _all_zero(dproblem):
         # Derivatives with respect to the problem's data (the crops' rays in the

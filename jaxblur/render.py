@@ -685,10 +685,10 @@ def _sweep(crop: Crop, target: DotTarget, r_sub, D_sub, edge: str, *, jac=False,
     m = r_sub.shape[0]
     i0, j0 = _window_starts(crop, D_sub, wh, ww)
     # Measured on 2 CPU cores, 64 sub-samples of a 36 × 36 window: one sample a step is
-    # fastest for the image. The Jacobian wants more (one a step copies J each step): of
-    # 4, 8 and 16 (48 samples of 44 × 44, one camera's dense fit Jacobian) 16 was fastest,
-    # 4.8–5.8 against 6.6–7.0 ms for 4.
-    c = _chunk_size(m, 16 if jac else 1)
+    # fastest for the image. The Jacobian wants more (one a step copies J each step): 8
+    # or 16 (48 samples of 44 × 44: one camera's dense fit Jacobian 4.8–6.5 ms, against
+    # 6.6–7.0 for 4); 16 unrolls twice the placements and compiles ~3 s longer a fit.
+    c = _chunk_size(m, 8 if jac else 1)
     n = m // c
     dtype = planes.dtype
     z = jnp.zeros((), jnp.int32)
