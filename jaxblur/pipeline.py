@@ -265,6 +265,15 @@ FALLBACK_RMS = 1.25
 # where it would end; if it wins anyway it goes on from where it stopped (and, not
 # converged, brings in the stereo starts: `_fits_badly`).
 RACE_STEPS = 20
+# Each stage of a monocular fit (a view start) stops after this many LM steps. One view
+# leaves a long, shallow valley (the moments' depth and spacing along the image path): at
+# 30 px, seed 9's degree-4 stage ran to its 100 steps with χ² still falling (8943 after 5
+# steps, 5985 after 40, 5746 after 100), yet the stereo fit from it needs only the depth.
+# Measured on Table 1's nine captures with the longest monocular fits (30 px seeds 1, 3,
+# 5, 8, 9; 3 px seeds 4, 9; 10 px seeds 8, 9): the same fitted paths to 1e-4 mm; where
+# the cap bites, the two views' monocular steps 100–201 → 83–104 (30 px seeds 5, 8, 9,
+# 10 px seed 9). A cap of 10 was too tight (3 px seed 9: 0.136 → 0.37 mm).
+MONO_STEPS = 30
 
 
 def _race(prep, ks, run, lowest, which, best=None, best_problem=None):
@@ -292,6 +301,7 @@ def _race(prep, ks, run, lowest, which, best=None, best_problem=None):
                 mono_degrees,
                 arc=False,
                 uncertainty=False,
+                max_steps=MONO_STEPS,
             )
             cands.append(
                 [
