@@ -455,8 +455,8 @@ def residuals(
 ) -> Float[Array, "R"]:
     """The whitened residual vector at scaled parameters z (`initial_params` gives z0):
     both crops' pixels, then the smoothness prior, then the pins of inactive coefficients."""
-    cD, cr, ph = _unpack(z, problem)
-    r, D = problem.path.poses(cD, cr)
+    cD, cr, _ = _unpack(z, problem)  # the images unpack z themselves (`_camera_model`)
+    _, D = problem.path.poses(cD, cr)
     out = []
     for c in range(2):
 
