@@ -51,6 +51,8 @@ from .render import (
     _is_zero,
     make_crop,
     mean_coverage,
+    mean_coverage_jacobian,
+    ring_for,
     substeps_for,
     window_for,
 )
@@ -246,12 +248,15 @@ def prepare_problem(
     levels: tuple[float, float] | None = (0.0, 255.0),
     substeps: int | None = None,
     window: int | None = None,
+    ring: int | None = None,
 ) -> tuple[FitProblem, int]:
     """Build a `FitProblem` from full images, crop windows (u0, v0, w, h) and an initial path.
 
     `window` (px) is the evaluation window of each sub-sample (`render.Crop.window`);
-    None sizes it from the initial path with `render.window_for`. Problems that are to be
-    batched, or to share one compilation, need the same window: pass a common one.
+    None sizes it from the initial path with `render.window_for`; `ring` likewise the
+    pixels per sub-sample its pose Jacobian is evaluated at (`render.Crop.ring`,
+    `render.ring_for`). Problems that are to be batched, or to share one compilation,
+    need the same window and ring: pass common ones.
 
     Returns (problem, substeps). Pixels clipped at either end of the sensor's range
     (≤ levels[0] or ≥ levels[1]) get zero weight: a clipped value is not Gaussian about
@@ -274,7 +279,8 @@ def prepare_problem(
         # (exact while the window holds the dot; sized from the initial path with a margin
         # for the fit's moves): a 64×64 crop holds a ~25 px dot, so this is ~3× less work.
         win = window if window is not None else window_for(cam, target, D0, margin_px=6.0)
-        crop = make_crop(cam, u0, v0, w, h, window=win if win < min(w, h) else None)
+        ring_px = ring if ring is not None else ring_for(cam, target, D0)
+        crop = make_crop(cam, u0, v0, w, h, window=win if win < min(w, h) else None, ring=ring_px)
         b0, s0 = estimate_noise(sub)
         wt = np.full(sub.shape, 1.0 / s0)
         if levels is not None:
@@ -420,20 +426,30 @@ def _camera_image(z, problem: FitProblem, c: int):
 def _camera_image_jvp(c, primals, tangents):
     # The image's Jacobian with respect to z, dense (H, W, P), as the primal part of the
     # rule: `jax.linearize` (at every LM step) then keeps this small matrix instead of the
-    # renderer's per-sample planes (5 M × H × W: 8× larger at 15 px of blur, 48
-    # sub-samples, 29 parameters), and the damped solves and the trust region's
-    # predictions are plain products with it. Measured there: 24 → 16 ms an LM step (the
-    # planes were copied through optimistix's loop state). The columns come from the
-    # renderer's block custom_jvp (`render.mean_coverage`); `jacfwd` rather than
-    # `linearize` + vmap: as fast, and a fit compiles ~1.5 s sooner.
+    # renderer's per-sample Jacobians, and the damped solves and the trust region's
+    # predictions are plain products with it (24 → 16 ms an LM step at 15 px of blur when
+    # it replaced the renderer's dense planes in the loop state). The coverage's columns
+    # come from `render.mean_coverage_jacobian` along the sub-poses' derivatives (the
+    # path model's Jacobian, M × 6 × P); the photometry is chained here as
+    # `_camera_model` applies it.
     z, problem = primals
     dz, dproblem = tangents
     if _is_zero(dz):
         out = _camera_model(z, problem, c, "block")
         tangent = jnp.zeros_like(out)
     else:
-        model = lambda zz: (_camera_model(zz, problem, c, "block"),) * 2  # noqa: E731
-        J, out = jax.jacfwd(model, has_aux=True)(z)
+
+        def poses(zz):
+            cD, cr, ph = _unpack(zz, problem)
+            r_sub, D_sub = problem.path.sub_poses(cD, cr)
+            return jnp.concatenate([r_sub, D_sub], axis=-1), ph[c]
+
+        (pose, ph), (dpose, dph) = poses(z), jax.jacfwd(poses)(z)
+        cov, Jcov = mean_coverage_jacobian(
+            problem.crops[c], problem.target, pose[:, :3], pose[:, 3:], dpose
+        )
+        out = ph[0] + ph[1] * cov
+        J = dph[0] + dph[1] * cov[..., None] + ph[1] * Jcov
         tangent = J @ dz
     if not _all_zero(dproblem):
         # Derivatives with respect to the problem's data (the crops' rays in the

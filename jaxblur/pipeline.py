@@ -34,7 +34,7 @@ from .fit import (
     stack_problems,
 )
 from .io import Capture, load_capture, write_result
-from .render import DotTarget, moment_times, substeps_for, window_for
+from .render import DotTarget, moment_times, ring_for, substeps_for, window_for
 
 __all__ = [
     "FittedTarget",
@@ -131,6 +131,7 @@ class PreparedCapture:
     capture: Capture | None = None
     config: FitConfig | None = None
     window: int | None = None
+    ring: int | None = None
 
     def problem_for(self, k: int, r0: np.ndarray, D0: np.ndarray) -> FitProblem:
         """Dot k's problem (same crops, substeps and window) from the start (r0, D0)."""
@@ -146,6 +147,7 @@ class PreparedCapture:
             levels=(0.0, float(2**cap.bit_depth - 1)),
             substeps=self.substeps,
             window=self.window,
+            ring=self.ring,
         )[0]
 
 
@@ -189,8 +191,8 @@ def prepare_capture(
     if not usable:
         return PreparedCapture([], [], [], skipped, 0)
     shape = capture.left.shape
-    # One crop size, one substep count and one evaluation window (static sizes: they key
-    # the compilation) for all dots: one compilation per capture.
+    # One crop size, one substep count, one evaluation window and one Jacobian ring (static
+    # sizes: they key the compilation) for all dots: one compilation per capture.
     w = _round_up(max(max(t.crop_left.width, t.crop_right.width) for t in usable))
     h = _round_up(max(max(t.crop_left.height, t.crop_right.height) for t in usable))
     target = DotTarget(capture.radius_mm, capture.polarity)
@@ -201,12 +203,22 @@ def prepare_capture(
         for _r0, D0 in inits
         for cam in capture.rig.cameras
     )
+    ring = max(ring_for(cam, target, D0) for _r0, D0 in inits for cam in capture.rig.cameras)
     windows = [
         (_window(tg.crop_left, (w, h), shape), _window(tg.crop_right, (w, h), shape))
         for tg in usable
     ]
     prep = PreparedCapture(
-        usable, windows, [], skipped, S, [], capture=capture, config=config, window=window
+        usable,
+        windows,
+        [],
+        skipped,
+        S,
+        [],
+        capture=capture,
+        config=config,
+        window=window,
+        ring=ring,
     )
     for k, (tg, (r0, D0)) in enumerate(zip(usable, inits, strict=True)):
         prep.problems.append(prep.problem_for(k, r0, D0))

@@ -20,8 +20,10 @@ between moments cut the corners of a curved path.)
 The per-moment structure (each sub-sample's image depends on its own pose only) is exposed
 twice: `sample_jacobian` gives the 6-column blocks, and `mean_coverage` carries a
 `jax.custom_jvp` that uses them, so that `jax.jacfwd` / `jax.linearize` of anything built
-on it (the fit's residuals) costs one block Jacobian per sub-sample (in closed form,
-`_coverage_kernel_jac`) and one matrix product, instead of one render per parameter.
+on it costs one block Jacobian per sub-sample (in closed form, `_coverage_kernel_jac`,
+evaluated only on the sample's ring of partly covered pixels, `Crop.ring`) and one
+scatter of the rings, instead of one render per parameter; `mean_coverage_jacobian` gives
+the dense image Jacobian along given pose tangents directly (the fit's LM uses it).
 
 Accuracy (tests/test_render.py, experiments/bench_render.py). Against a truth of hard
 edges, 8 × 8 supersampling and 32 sub-samples per moment, on the canonical 64 × 64 crops
@@ -64,6 +66,7 @@ __all__ = [
     "Crop",
     "make_crop",
     "window_for",
+    "ring_for",
     "moment_times",
     "sample_matrix",
     "substep_poses",
@@ -71,6 +74,7 @@ __all__ = [
     "sharp_coverage",
     "mean_coverage",
     "sample_jacobian",
+    "mean_coverage_jacobian",
     "sharp_image",
     "blurred_image",
     "render_smp",
@@ -152,6 +156,9 @@ class Crop(eqx.Module):
     window × window block of pixels around the dot's projected centre (the rest of the
     crop is exactly 0 coverage there). It must hold the whole sharp dot plus its
     anti-aliasing footprint: use `window_for`. None evaluates every pixel.
+
+    ring (static): how many pixels per sub-sample the pose Jacobian is evaluated at (its
+    ring of partly covered pixels; see `ring_for`). None: a bound from the window alone.
     """
 
     origin: Float[Array, "3"]
@@ -163,10 +170,13 @@ class Crop(eqx.Module):
     v0: int = eqx.field(static=True)
     supersample: int = eqx.field(static=True)
     window: int | None = eqx.field(static=True, default=None)
+    ring: int | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         if self.window is not None and not int(self.window) >= 1:
             raise ValueError(f"`Crop(window={self.window})` must be a positive int or None")
+        if self.ring is not None and not int(self.ring) >= 1:
+            raise ValueError(f"`Crop(ring={self.ring})` must be a positive int or None")
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -175,6 +185,10 @@ class Crop(eqx.Module):
     def with_window(self, window: int | None) -> Crop:
         """The same rays with another evaluation window (see the class docstring)."""
         return dataclasses.replace(self, window=None if window is None else int(window))
+
+    def with_ring(self, ring: int | None) -> Crop:
+        """The same rays with another Jacobian ring size (see the class docstring)."""
+        return dataclasses.replace(self, ring=None if ring is None else int(ring))
 
     def pixel_centres(self) -> Float[Array, "H W 2"]:
         h, w = self.shape
@@ -195,12 +209,13 @@ def make_crop(
     *,
     supersample: int = 1,
     window: int | None = None,
+    ring: int | None = None,
 ) -> Crop:
     """Rays of the pixels u0 ≤ u < u0 + width, v0 ≤ v < v0 + height of `camera`.
 
     With `supersample` = s, each pixel is sampled on an s × s grid of sub-pixel points
-    (centred on the pixel), each with a footprint of 1/s pixel. `window`: see `Crop`
-    (`window_for` gives a safe size).
+    (centred on the pixel), each with a footprint of 1/s pixel. `window`, `ring`: see
+    `Crop` (`window_for`, `ring_for` give safe sizes).
     """
     width, height, supersample = int(width), int(height), int(supersample)
     if width <= 0 or height <= 0:
@@ -220,6 +235,7 @@ def make_crop(
         v0=int(v0),
         supersample=supersample,
         window=None if window is None else int(window),
+        ring=None if ring is None else int(ring),
     )
 
 
@@ -265,6 +281,24 @@ def _crop_rays(camera: Camera, u0, v0, width: int, height: int, supersample: int
     )
 
 
+def _radius_px(camera: Camera, target: DotTarget, D) -> float:
+    """The largest projected radius (px) of the dot over the positions D, any tilt (a
+    sphere of the dot's radius bounds it), through the full camera model."""
+    D = np.asarray(D, dtype=float).reshape(-1, 3)
+    g = np.linspace(-1.0, 1.0, 5)
+    e = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    e = e[np.linalg.norm(e, axis=-1) > 0]
+    e = e / np.linalg.norm(e, axis=-1, keepdims=True)
+    rad = float(target.radius_mm)
+    pts = D[:, None, :] + rad * e[None]
+    uv_c = np.asarray(_project(camera, jnp.asarray(D)))
+    uv_e = np.asarray(_project(camera, jnp.asarray(pts)))
+    r_px = float(np.nanmax(np.linalg.norm(uv_e - uv_c[:, None, :], axis=-1)))
+    if not np.isfinite(r_px):
+        raise ValueError("a position projects to no finite pixel (behind the camera?)")
+    return r_px
+
+
 def window_for(
     camera: Camera,
     target: DotTarget,
@@ -280,25 +314,39 @@ def window_for(
     footprint and `margin_px` for the approximate centre, rounded up to a multiple of
     `multiple` (few distinct sizes, few recompilations). Called outside jit.
     """
-    D = np.asarray(D, dtype=float).reshape(-1, 3)
-    g = np.linspace(-1.0, 1.0, 5)
-    e = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
-    e = e[np.linalg.norm(e, axis=-1) > 0]
-    e = e / np.linalg.norm(e, axis=-1, keepdims=True)
-    rad = float(target.radius_mm)
-    pts = D[:, None, :] + rad * e[None]
-    uv_c = np.asarray(_project(camera, jnp.asarray(D)))
-    uv_e = np.asarray(_project(camera, jnp.asarray(pts)))
-    r_px = float(np.nanmax(np.linalg.norm(uv_e - uv_c[:, None, :], axis=-1)))
-    if not np.isfinite(r_px):
-        raise ValueError(
-            "`window_for`: a position projects to no finite pixel (behind the camera?)"
-        )
+    try:
+        r_px = _radius_px(camera, target, D)
+    except ValueError as err:
+        raise ValueError(f"`window_for`: {err}") from None
     # The window is centred on the rounded centre: ±(size − 1)/2 − ½ must hold the radius,
     # the half-diagonal footprint (√2/2 px) and the margin.
     need = 2.0 * (r_px + 0.5 * math.sqrt(2.0) + margin_px + 0.5) + 1.0
     m = max(1, int(multiple))
     return int(m * math.ceil(need / m))
+
+
+def _ring_pixels(radius_px: float, supersample: int) -> int:
+    # A pixel's coverage changes with the pose only within the trapezoid's support of the
+    # edge, ≤ √2/2 px either side across its footprint (s × s sub-pixel points spread
+    # that by up to (1 − 1/s) × as much again): a ring of ≤ √2 L pixels for an image edge
+    # of length L ≤ 2π × radius (4/π L on average over a circle's edge directions).
+    # 1.25× that, plus 32 for the pixel grid's rounding.
+    width = math.sqrt(2.0) * (2.0 - 1.0 / supersample)
+    return int(32 * math.ceil((1.25 * width * 2.0 * math.pi * radius_px + 32) / 32))
+
+
+def ring_for(
+    camera: Camera, target: DotTarget, D: Float[ArrayLike, "*N 3"], *, supersample: int = 1
+) -> int:
+    """A safe `Crop.ring` for a dot of `target` at the positions D (concrete values): the
+    partly covered pixels of one sharp image, at most, with a margin (`_ring_pixels`).
+    On the canonical captures (3–30 px of blur): 192, where the rings held ≤ 106.
+    Called outside jit."""
+    try:
+        r_px = _radius_px(camera, target, D)
+    except ValueError as err:
+        raise ValueError(f"`ring_for`: {err}") from None
+    return _ring_pixels(r_px, supersample)
 
 
 @jax.jit
@@ -668,16 +716,43 @@ def _chunk_size(m: int, most: int) -> int:
     return next(c for c in range(min(m, most), 0, -1) if m % c == 0)
 
 
+def _ring_size(crop: Crop) -> int:
+    """How many pixels of a window the pose Jacobian is evaluated at, per sub-sample:
+    `crop.ring`, or without it a bound from the window, which holds the whole dot
+    (`window_for`): the dot's image radius is below (window − 1)/2 − 1.2 px."""
+    wh, ww = _window_shape(crop)
+    if crop.ring is not None:
+        return min(wh * ww, int(crop.ring))
+    radius = max(0.5 * (min(wh, ww) - 1) - 1.2, 1.0)
+    return min(wh * ww, _ring_pixels(radius, crop.supersample))
+
+
+def _ring_indices(mask, size: int):
+    """The positions of the first `size` True entries of a flat mask (padded with 0) and
+    how many there are: a cumulative sum and one scatter (`jnp.nonzero(size=)` does the
+    same ~1.4× slower here)."""
+    pos = jnp.cumsum(mask) - 1
+    slot = jnp.where(mask & (pos < size), pos, size)  # the rest → a spare slot, dropped
+    idx = jnp.zeros(size + 1, jnp.int32).at[slot].set(jnp.arange(mask.shape[0], dtype=jnp.int32))
+    return idx[:size], pos[-1] + 1
+
+
 def _sweep(crop: Crop, target: DotTarget, r_sub, D_sub, edge: str, *, jac=False, each=False):
     """Evaluate every sub-sample in its window and place the results in the crop.
 
-    Returns (Σ_k cov_k (H, W), (N (M, 5, H, W), T5 (M, 5, 6)) or None, cov (M, H, W) or
-    None): the sum over sub-samples, with jac=True each sample's pose Jacobian in the
-    natural form of `_coverage_kernel_jac` (block k = Σ_q N[k, q] T5[k, q]), with
-    each=True each sample's coverage. A `lax.scan` over chunks of a few sub-samples keeps every
-    intermediate of the kernel in cache and places windows in place
-    (dynamic_update_slice): the gather/scatter forms of the same thing are several
-    times slower on CPU.
+    Returns (Σ_k cov_k (H, W), Jacobian or None, cov (M, H, W) or None): the sum over
+    sub-samples; with jac=True each sample's pose Jacobian at the pixels where it is not
+    zero, (N (M, 5, K), pixel (M, K), T5 (M, 5, 6)): ∂cov_k[pixel[k, j]]/∂(r_k, D_k) =
+    Σ_q N[k, q, j] T5[k, q] (the natural form of `_coverage_kernel_jac`; unused slots
+    have N = 0; pixel is the flat index into the crop); with each=True each sample's
+    coverage. A `lax.scan` over chunks of a few sub-samples keeps every intermediate of
+    the kernel in cache and places windows in place (dynamic_update_slice): the
+    gather/scatter forms of the same thing are several times slower on CPU.
+
+    The Jacobian is evaluated only on each sample's ring of partly covered pixels
+    (`_ring_size`), found from its coverage: about 5 % of a window's pixels (≤ 100 of
+    44 × 44 at 15 px of blur), where the closed-form kernel is ~20 array operations
+    a pixel.
     """
     h, w = crop.shape
     wh, ww = _window_shape(crop)
@@ -685,41 +760,48 @@ def _sweep(crop: Crop, target: DotTarget, r_sub, D_sub, edge: str, *, jac=False,
     m = r_sub.shape[0]
     i0, j0 = _window_starts(crop, D_sub, wh, ww)
     # Measured on 2 CPU cores, 64 sub-samples of a 36 × 36 window: one sample a step is
-    # fastest for the image. The Jacobian wants more (one a step copies J each step): 8
-    # or 16 (48 samples of 44 × 44: one camera's dense fit Jacobian 4.8–6.5 ms, against
-    # 6.6–7.0 for 4); 16 unrolls twice the placements and compiles ~3 s longer a fit.
+    # fastest for the image; the Jacobian's gathers and kernel want more (8).
     c = _chunk_size(m, 8 if jac else 1)
     n = m // c
     dtype = planes.dtype
     z = jnp.zeros((), jnp.int32)
     origin, radius = crop.origin, target.radius_mm
+    K = _ring_size(crop)
 
     def window(i, j):
         pw = jax.lax.dynamic_slice(planes, (z, z, i, j), planes.shape[:2] + (wh, ww))
         okw = jax.lax.dynamic_slice(ok, (z, i, j), ok.shape[:1] + (wh, ww))
         return pw, okw
 
+    def ring_jacobian(pw, okw, cov, rr, DD):
+        # Gather the partly covered pixels' planes (9, S, 1, K) and run the kernel there.
+        flat = (cov > 0.0) & (cov < 1.0)
+        idx, count = jax.vmap(lambda f: _ring_indices(f, K))(flat.reshape(c, -1))
+        pg = jnp.take_along_axis(pw.reshape(pw.shape[:3] + (-1,)), idx[:, None, None], -1)
+        okg = jnp.take_along_axis(okw.reshape(okw.shape[:2] + (-1,)), idx[:, None], -1)
+        kern = lambda p, k, r, D: _coverage_kernel_jac(p, k, origin, radius, r, D)  # noqa: E731
+        _, blk, T5 = jax.vmap(kern)(pg[..., None, :], okg[..., None, :], rr, DD)
+        used = jnp.arange(K)[None, :] < count[:, None]
+        return jnp.where(used[:, None], blk[:, :, 0], 0.0), idx, T5
+
     def body(carry, x):
-        acc, J, C = carry
+        acc, C = carry
         rr, DD, ii, jj, kk = x
         pw, okw = jax.vmap(window)(ii, jj)
-        T5 = None
-        if jac:
-            kern = lambda p, k, r, D: _coverage_kernel_jac(p, k, origin, radius, r, D)  # noqa: E731
-            cov, blk, T5 = jax.vmap(kern)(pw, okw, rr, DD)
-        else:
-            kern = lambda p, k, r, D: _coverage_kernel(p, k, origin, radius, r, D, edge)  # noqa: E731
-            cov = jax.vmap(kern)(pw, okw, rr, DD)
+        kern = lambda p, k, r, D: _coverage_kernel(p, k, origin, radius, r, D, edge)  # noqa: E731
+        cov = jax.vmap(kern)(pw, okw, rr, DD)
         for q in range(c):
             at = (ii[q], jj[q])
             acc = jax.lax.dynamic_update_slice(
                 acc, jax.lax.dynamic_slice(acc, at, (wh, ww)) + cov[q], at
             )
-            if jac:
-                J = jax.lax.dynamic_update_slice(J, blk[q][None], (kk[q], z) + at)
             if each:
                 C = jax.lax.dynamic_update_slice(C, cov[q][None], (kk[q],) + at)
-        return (acc, J, C), T5
+        if not jac:
+            return (acc, C), None
+        blk, idx, T5 = ring_jacobian(pw, okw, cov, rr, DD)
+        pixel = (ii[:, None] + idx // ww) * w + jj[:, None] + idx % ww
+        return (acc, C), (blk, pixel, T5)
 
     xs = (
         r_sub.reshape(n, c, 3),
@@ -728,13 +810,23 @@ def _sweep(crop: Crop, target: DotTarget, r_sub, D_sub, edge: str, *, jac=False,
         j0.reshape(n, c),
         jnp.arange(m, dtype=jnp.int32).reshape(n, c),
     )
-    init = (
-        jnp.zeros((h, w), dtype),
-        jnp.zeros((m, 5, h, w), dtype) if jac else None,
-        jnp.zeros((m, h, w), dtype) if each else None,
-    )
-    (acc, J, C), T5 = jax.lax.scan(body, init, xs)
-    return acc, None if J is None else (J, T5.reshape(m, 5, 6)), C
+    init = (jnp.zeros((h, w), dtype), jnp.zeros((m, h, w), dtype) if each else None)
+    (acc, C), ys = jax.lax.scan(body, init, xs)
+    if not jac:
+        return acc, None, C
+    N, pixel, T5 = ys
+    return acc, (N.reshape(m, 5, K), pixel.reshape(m, K), T5.reshape(m, 5, 6)), C
+
+
+def _pose_tangents(jac, dpose, size: int):
+    """The mean coverage's derivative along P pose tangents dpose (M, 6, P) → (size, P),
+    from `_sweep`'s ring Jacobian (a scatter-add of each sample's ring)."""
+    N, pixel, T5 = jac
+    m = N.shape[0]
+    # Each sample's tangents in natural coordinates (M, 5, P), then per ring pixel.
+    G = jnp.einsum("mqj,mjp->mqp", T5, dpose)
+    vals = jnp.einsum("mqk,mqp->mkp", N, G).reshape(-1, dpose.shape[-1])
+    return jnp.zeros((size, dpose.shape[-1]), N.dtype).at[pixel.reshape(-1)].add(vals) / m
 
 
 def _coverage_samples(crop, target, r_sub, D_sub, edge):
@@ -755,8 +847,36 @@ def sample_jacobian(
     """
     r_sub = jnp.asarray(r_sub)
     D_sub = jnp.asarray(D_sub)
-    _, (N, T5), C = _sweep(crop, target, r_sub, D_sub, "box", jac=True, each=True)
-    return C, jnp.einsum("mqhw,mqj->mhwj", N, T5)
+    _, (N, pixel, T5), C = _sweep(crop, target, r_sub, D_sub, "box", jac=True, each=True)
+    m, (h, w) = r_sub.shape[0], crop.shape
+    rows = jnp.broadcast_to(jnp.arange(m)[:, None], pixel.shape)
+    blocks = (
+        jnp.zeros((m, h * w, 6), N.dtype).at[rows, pixel].add(jnp.einsum("mqk,mqj->mkj", N, T5))
+    )
+    return C, blocks.reshape(m, h, w, 6)
+
+
+def mean_coverage_jacobian(
+    crop: Crop,
+    target: DotTarget,
+    r_sub: Float[Array, "M 3"],
+    D_sub: Float[Array, "M 3"],
+    dpose: Float[Array, "M 6 P"],
+) -> tuple[Float[Array, "H W"], Float[Array, "H W P"]]:
+    """The mean coverage (edge="box") and its derivatives along P pose tangents.
+
+    dpose[k, :, p] is tangent p of sub-sample k's pose (r_k, D_k), e.g. the derivative of
+    a path model's sub-poses with respect to its P parameters: the result is then the
+    dense Jacobian of the image with respect to them, ∂cov/∂θ_p = 1/M Σ_k ∂cov_k/∂(r_k,
+    D_k) dpose[k, :, p] (eq. 19's average, block by block), computed from the per-sample
+    Jacobians on their rings of partly covered pixels (`sample_jacobian` has them in full).
+    """
+    r_sub = jnp.asarray(r_sub)
+    D_sub = jnp.asarray(D_sub)
+    acc, jac, _ = _sweep(crop, target, r_sub, D_sub, "box", jac=True)
+    h, w = crop.shape
+    J = _pose_tangents(jac, jnp.asarray(dpose), h * w)
+    return acc / r_sub.shape[0], J.reshape(h, w, -1)
 
 
 def _mean_coverage_primal(crop, target, r_sub, D_sub, edge):
@@ -793,23 +913,17 @@ def _all_zero(tangents) -> bool:
 def _mean_coverage_fast_jvp(primals, tangents):
     crop, target, r_sub, D_sub = primals
     dcrop, dtarget, dr, dD = tangents
-    m = r_sub.shape[0]
     if _is_zero(dr) and _is_zero(dD):
         out = _mean_coverage_primal(crop, target, r_sub, D_sub, "box")
         tangent = jnp.zeros_like(out)
     else:
-        acc, (N, T5), _ = _sweep(crop, target, r_sub, D_sub, "box", jac=True)
-        out = acc / m
         dr = jnp.zeros_like(r_sub) if _is_zero(dr) else dr
         dD = jnp.zeros_like(D_sub) if _is_zero(dD) else dD
-        dpose = jnp.concatenate([dr, dD], axis=-1)  # (M, 6)
-        # Each sample's pose tangent in natural coordinates (M, 5), then one contraction
-        # over (sample, natural column). Under jacfwd / vmap of this rule the planes are
-        # primal-only, computed once; only these products carry the batch of tangents,
-        # and the second becomes one matrix product (H·W, 5M) @ (5M, batch).
-        dnat = jnp.einsum("mqj,mj->mq", T5, dpose)
-        h, w = crop.shape
-        tangent = (dnat.reshape(-1) @ N.reshape(5 * m, h * w)).reshape(h, w) / m
+        dpose = jnp.concatenate([dr, dD], axis=-1)[..., None]  # (M, 6, 1)
+        # Under jacfwd / vmap of this rule the kernel's planes are primal-only, computed
+        # once; only the tangent products and the ring scatter carry the batch.
+        out, tangent = mean_coverage_jacobian(crop, target, r_sub, D_sub, dpose)
+        tangent = tangent[..., 0]
     # The camera and target enter through the plain forward-mode rule; with
     # symbolic_zeros their (usual) zero tangents cost nothing.
     if not _all_zero((dcrop, dtarget)):
