@@ -773,16 +773,21 @@ def _sweep(crop: Crop, target: DotTarget, r_sub, D_sub, edge: str, *, jac=False,
         okw = jax.lax.dynamic_slice(ok, (z, i, j), ok.shape[:1] + (wh, ww))
         return pw, okw
 
-    def ring_jacobian(pw, okw, cov, rr, DD):
-        # Gather the partly covered pixels' planes (9, S, 1, K) and run the kernel there.
+    flat_planes = planes.reshape(-1, h * w)  # (9 S, H W): gathered from by crop pixel
+    flat_ok = ok.reshape(-1, h * w)
+
+    def ring_jacobian(cov, ii, jj, rr, DD):
+        # The partly covered pixels of each window, as crop pixels; their planes
+        # (9, S, 1, K) straight from the crop (3× faster than from the window slices).
         flat = (cov > 0.0) & (cov < 1.0)
         idx, count = jax.vmap(lambda f: _ring_indices(f, K))(flat.reshape(c, -1))
-        pg = jnp.take_along_axis(pw.reshape(pw.shape[:3] + (-1,)), idx[:, None, None], -1)
-        okg = jnp.take_along_axis(okw.reshape(okw.shape[:2] + (-1,)), idx[:, None], -1)
+        pixel = (ii[:, None] + idx // ww) * w + jj[:, None] + idx % ww
+        pg = jnp.moveaxis(flat_planes[:, pixel], 1, 0).reshape((c,) + planes.shape[:2] + (1, K))
+        okg = jnp.moveaxis(flat_ok[:, pixel], 1, 0).reshape((c,) + ok.shape[:1] + (1, K))
         kern = lambda p, k, r, D: _coverage_kernel_jac(p, k, origin, radius, r, D)  # noqa: E731
-        _, blk, T5 = jax.vmap(kern)(pg[..., None, :], okg[..., None, :], rr, DD)
+        _, blk, T5 = jax.vmap(kern)(pg, okg, rr, DD)
         used = jnp.arange(K)[None, :] < count[:, None]
-        return jnp.where(used[:, None], blk[:, :, 0], 0.0), idx, T5
+        return jnp.where(used[:, None], blk[:, :, 0], 0.0), pixel, T5
 
     def body(carry, x):
         acc, C = carry
@@ -799,9 +804,7 @@ def _sweep(crop: Crop, target: DotTarget, r_sub, D_sub, edge: str, *, jac=False,
                 C = jax.lax.dynamic_update_slice(C, cov[q][None], (kk[q],) + at)
         if not jac:
             return (acc, C), None
-        blk, idx, T5 = ring_jacobian(pw, okw, cov, rr, DD)
-        pixel = (ii[:, None] + idx // ww) * w + jj[:, None] + idx % ww
-        return (acc, C), (blk, pixel, T5)
+        return (acc, C), ring_jacobian(cov, ii, jj, rr, DD)
 
     xs = (
         r_sub.reshape(n, c, 3),
