@@ -148,6 +148,10 @@ class FitConfig(eqx.Module):
             raise ValueError(f"`FitConfig(max_steps={self.max_steps})` must be ≥ 1")
 
 
+# LM also stops when an accepted step lowers χ² by less than this (see `_StallingLM`).
+_CHI2_STALL = 0.01
+
+
 class FitProblem(eqx.Module):
     """Everything one target's fit needs, as arrays (vmappable across targets)."""
 
@@ -175,6 +179,10 @@ class FitProblem(eqx.Module):
     # `solve(max_steps=)` lowers it without recompiling); a fit stopped by it is not
     # converged. The optimistix solver only; jaxopt runs to `FitConfig.max_steps`.
     step_limit: Int[Array, ""]
+    # LM stops once a step lowers χ² (or is predicted to) by less than this
+    # (`_StallingLM`; `_CHI2_STALL` by default): looser for fits that only bring a start
+    # near (`pipeline.MONO_STALL`). Data, like `step_limit`.
+    stall_chi2: Float[Array, ""]
 
 
 class FitResult(eqx.Module):
@@ -342,12 +350,16 @@ def prepare_problem(
         depth_ref=jnp.asarray(z),
         depth_weight=jnp.asarray(0.0),
         step_limit=jnp.asarray(NO_STEP_LIMIT, jnp.int32),
+        stall_chi2=jnp.asarray(_CHI2_STALL),
     )
     return problem, S
 
 
 def monocular(
-    problem: FitProblem, camera: int, rig: StereoRig, depth_sd_mm: float = 1.0
+    problem: FitProblem,
+    camera: int,
+    rig: StereoRig,
+    depth_sd_mm: float = 1.0,
 ) -> FitProblem:
     """The problem restricted to one camera's crop (the other's pixels weighted 0).
 
@@ -503,8 +515,6 @@ def initial_params(problem: FitProblem) -> Float[Array, "P"]:
     return _pack(problem.cD0, problem.cr0, problem.phot0, problem)
 
 
-# LM also stops when an accepted step lowers χ² by less than this (see `_StallingLM`).
-_CHI2_STALL = 0.01
 # `FitProblem.step_limit` of a new problem: none beyond `FitConfig.max_steps`.
 NO_STEP_LIMIT = 2**30
 
@@ -534,12 +544,12 @@ class _StallingLM(optx.LevenbergMarquardt):
         # (a rise): neither counts as a stall.
         before = jnp.sum(state.f_info.residual**2)
         after = jnp.sum(new.f_info.residual**2)
-        stalled = (after < before) & (before - after < _CHI2_STALL)
+        stalled = (after < before) & (before - after < args.stall_chi2)
         # Or the next step's predicted reduction (the Gauss–Newton model at the new point)
         # is below the same threshold: no need to evaluate it to know.
         accepted = new.num_accepted_steps > state.num_accepted_steps
         pred = -2.0 * self.search.predict_reduction(new.y_eval - y, new.f_info)
-        stalled = stalled | (accepted & (pred < _CHI2_STALL))
+        stalled = stalled | (accepted & (pred < args.stall_chi2))
         # The problem's own step limit (`FitProblem.step_limit`; `_solve_z` reports a fit
         # stopped by it as not converged).
         stop = new.terminate | stalled | (new.num_steps >= args.step_limit)

@@ -286,6 +286,13 @@ RACE_STEPS = 20
 # the cap bites, the two views' monocular steps 100–201 → 83–104 (30 px seeds 5, 8, 9,
 # 10 px seed 9). A cap of 10 was too tight (3 px seed 9: 0.136 → 0.37 mm).
 MONO_STEPS = 30
+# A monocular fit's lowest-degree stage stops once an LM step lowers χ² by less than this
+# (`FitProblem.stall_chi2`, 0.01 elsewhere); its next stage goes on from there at 0.01.
+# Those last steps creep along one view's depth–tilt valley (the 15 px bench dot, left
+# view, degree 2: χ² 8021 → 8016 over the last 15 of its 30 steps, 0.2–1.6 a step). On
+# the bench dot: a whole dot's steps 82 → 62, the same path (0.0223 mm). Loose at the
+# next stage as well (60 steps) moved 3 px seed 9 into another minimum (0.136 → 0.38 mm).
+MONO_STALL = 2.0
 
 
 def _race(prep, ks, run, lowest, which, best=None, best_problem=None):
@@ -308,13 +315,18 @@ def _race(prep, ks, run, lowest, which, best=None, best_problem=None):
             cands.append([prep.alternatives[k] for k in ks])
         else:
             c = ("left", "right").index(name)
-            mono = run(
-                [monocular(p, c, prep.capture.rig) for p in first],
-                mono_degrees,
-                arc=False,
-                uncertainty=False,
-                max_steps=MONO_STEPS,
-            )
+            mono = [monocular(p, c, prep.capture.rig) for p in first]
+            kw = {"arc": False, "uncertainty": False, "max_steps": MONO_STEPS}
+            if mono_degrees is None:
+                mono = run(mono, None, **kw)
+            else:
+                # The lowest degree only brings the path near: it stops at the looser
+                # `fit.MONO_STALL`; the next goes on from it at the usual threshold.
+                loose = [
+                    dataclasses.replace(m, stall_chi2=jnp.full_like(m.stall_chi2, MONO_STALL))
+                    for m in mono
+                ]
+                mono = run(mono, mono_degrees[1:], run(loose, mono_degrees[:1], **kw), **kw)
             cands.append(
                 [
                     prep.problem_for(
