@@ -41,7 +41,7 @@ few loops; with `Crop.window` (see `window_for`) each sub-sample is evaluated on
 window around its projected centre, which equals the full evaluation exactly when the
 window holds the dot (coverage is exactly 0 beyond one pixel outside the edge). On the
 canonical two 64 × 64 crops, 16 moments × 4 sub-samples, float64, 2 CPU cores:
-render ≈ 3 ms, full 96-column Jacobian ≈ 45 ms, ≈ 40× faster than plain `jax.jacfwd`
+render ≈ 2 ms, full 96-column Jacobian ≈ 27 ms, 16× faster than plain `jax.jacfwd`
 (`python experiments/bench_render.py`).
 """
 
