@@ -235,7 +235,8 @@ def _race_log(prep, sabotage: bool):
     def run(ps, degrees=None, best=None, **kw):
         best = [None] * len(ps) if best is None else best
         out = [solve(p, degrees=degrees, best=b, **kw) for p, b in zip(ps, best, strict=True)]
-        if degrees == [2] and kw.get("arc") is False:  # a race fit (monocular: [2, 4])
+        # A race fit: the lowest degree, stereo (a monocular fit has its depth prior).
+        if degrees == [2] and kw.get("arc") is False and float(ps[0].depth_weight) == 0.0:
             raced.extend(ps)
             if sabotage and len(raced) <= 2:
                 out = [dataclasses.replace(r, residual_rms=10.0 * r.noise_sigma) for r in out]
