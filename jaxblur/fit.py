@@ -515,6 +515,12 @@ def initial_params(problem: FitProblem) -> Float[Array, "P"]:
     return _pack(problem.cD0, problem.cr0, problem.phot0, problem)
 
 
+# A stage of the staged fit that a later stage continues stops once an LM step gains less
+# than this in χ² (the kept stage is then finished at `FitProblem.stall_chi2`): the last
+# steps of a stage from a straight start shrink slowly (the 15 px bench dot, degree 2:
+# Δχ² 45, 14, 3.4, 0.8, 0.2, 0.03 in its last six of 16 steps), and the next stage moves
+# every coefficient again.
+_STAGE_STALL = 2.0
 # `FitProblem.step_limit` of a new problem: none beyond `FitConfig.max_steps`.
 NO_STEP_LIMIT = 2**30
 
@@ -802,21 +808,37 @@ def _staged(
     active = None if best is None else jnp.ones(best.aic.shape, bool)
     if best is not None:
         problem = _warm(problem, best)
-    for d in degrees:
+    loose = None if best is None else jnp.zeros(best.aic.shape, bool)
+    for i, d in enumerate(degrees):
         problem = dataclasses.replace(problem, pin=_pin_vector(problem, d))
-        res = run(problem, config)
+        # A stage that a later one continues only brings the path near: it stops at the
+        # looser `_STAGE_STALL`; the stage kept is finished at the problem's own threshold
+        # below (the polish).
+        later = i < len(degrees) - 1
+        stage = problem
+        if later:
+            stall = jnp.maximum(problem.stall_chi2, _STAGE_STALL)
+            stage = dataclasses.replace(problem, stall_chi2=stall)
+        res = run(stage, config)
         total_steps = total_steps + res.steps
         if best is None:
             best, active = res, jnp.ones(res.aic.shape, bool)
+            loose = jnp.full(res.aic.shape, later)
         else:
             active = active & (res.aic < best.aic)
             best = _where(active, res, best)
+            loose = jnp.where(active, later, loose)
             if not bool(jnp.any(active)):
                 break
         # Warm start: the next stage begins where this one ended (the orders it adds at
         # the values they had, pinned, in this stage: 0 for a straight start).
         problem = _warm(problem, res)
     poly = dataclasses.replace(problem, pin=_pin_vector(problem, best.degree))
+    if bool(jnp.any(loose)):
+        # The polish: the kept degree's fit, stopped loosely, goes on from where it ended.
+        res = run(_warm(poly, best), config)
+        total_steps = total_steps + jnp.where(loose, res.steps, 0)
+        best = _where(loose, res, best)
     if (config.arc if arc is None else arc) and problem.cD0.shape[-2] >= ARC_ROWS:
         arc_problem = _as_arc(problem, best)
         res = run(arc_problem, config)
