@@ -325,14 +325,14 @@ def window_for(
     return int(m * math.ceil(need / m))
 
 
-def _ring_pixels(radius_px: float, supersample: int) -> int:
+def _ring_pixels(edge_px: float, supersample: int) -> int:
     # A pixel's coverage changes with the pose only within the trapezoid's support of the
     # edge, ≤ √2/2 px either side across its footprint (s × s sub-pixel points spread
     # that by up to (1 − 1/s) × as much again): a ring of ≤ √2 L pixels for an image edge
-    # of length L ≤ 2π × radius (4/π L on average over a circle's edge directions).
+    # of length L = `edge_px` (4/π L on average over a circle's edge directions).
     # 1.25× that, plus 32 for the pixel grid's rounding.
     width = math.sqrt(2.0) * (2.0 - 1.0 / supersample)
-    return int(32 * math.ceil((1.25 * width * 2.0 * math.pi * radius_px + 32) / 32))
+    return int(32 * math.ceil((1.25 * width * edge_px + 32) / 32))
 
 
 def ring_for(
@@ -346,7 +346,7 @@ def ring_for(
         r_px = _radius_px(camera, target, D)
     except ValueError as err:
         raise ValueError(f"`ring_for`: {err}") from None
-    return _ring_pixels(r_px, supersample)
+    return _ring_pixels(2.0 * math.pi * r_px, supersample)
 
 
 @jax.jit
@@ -718,13 +718,18 @@ def _chunk_size(m: int, most: int) -> int:
 
 def _ring_size(crop: Crop) -> int:
     """How many pixels of a window the pose Jacobian is evaluated at, per sub-sample:
-    `crop.ring`, or without it a bound from the window, which holds the whole dot
-    (`window_for`): the dot's image radius is below (window − 1)/2 − 1.2 px."""
+    `crop.ring`, or without it a bound on the dot's edge in the window. A window holds
+    the whole dot (`window_for`): its image radius is below (window − 1)/2 − 1.2 px.
+    Without a window, a dot of any size: a convex edge inside the crop is no longer than
+    the crop's perimeter."""
     wh, ww = _window_shape(crop)
     if crop.ring is not None:
         return min(wh * ww, int(crop.ring))
-    radius = max(0.5 * (min(wh, ww) - 1) - 1.2, 1.0)
-    return min(wh * ww, _ring_pixels(radius, crop.supersample))
+    if crop.window is not None:
+        edge = 2.0 * math.pi * max(0.5 * (min(wh, ww) - 1) - 1.2, 1.0)
+    else:
+        edge = 2.0 * (wh + ww)
+    return min(wh * ww, _ring_pixels(edge, crop.supersample))
 
 
 def _ring_indices(mask, size: int):

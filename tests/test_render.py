@@ -158,6 +158,31 @@ def test_ring_holds_every_partly_covered_pixel(rig, target, tilt, supersample):
     assert float(jnp.max(jnp.abs(short[1] - Jf[1]))) > 1e-3
 
 
+def test_ring_of_a_dot_larger_than_its_crop(rig, target):
+    """Without a window the ring is bounded by the crop's perimeter, whatever the dot's
+    size: a 16 × 16 crop inside a dot ~25 px across, against plain AD of the whole crop."""
+    r, D = _path(2, 1.0)
+    r_sub, D_sub = render.substep_poses(r, D, 2)
+    uv = np.asarray(rig.left.project(jnp.mean(D, axis=0)))
+    crop = render.make_crop(rig.left, int(uv[0]) + 2, int(uv[1]) - 8, 16, 16)
+    cov = _cov(crop, target, r_sub, D_sub)
+    assert float(jnp.min(cov)) < 0.1 and float(jnp.max(cov)) > 0.9  # the edge crosses it
+    plain = jax.jit(
+        jax.jacfwd(
+            lambda r_, D_: render.mean_coverage(crop, target, r_, D_, jacobian="generic"),
+            argnums=(0, 1),
+        )
+    )
+    Jp = plain(r_sub, D_sub)
+    for x, y in zip(_jac(crop, target, r_sub, D_sub), Jp, strict=True):
+        np.testing.assert_allclose(x, y, atol=1e-12, rtol=0)
+    each = jax.jit(render._coverage_samples, static_argnums=4)(crop, target, r_sub, D_sub, "box")
+    partly = int(jnp.max(jnp.sum((each > 0) & (each < 1), axis=(1, 2))))
+    assert 10 < partly <= render._ring_size(crop)
+    short = _jac(crop.with_ring(partly // 2), target, r_sub, D_sub)
+    assert float(jnp.max(jnp.abs(short[1] - Jp[1]))) > 1e-3
+
+
 def test_window_too_small_is_not_the_full_render(rig, target):
     """Sanity of the test above: a window smaller than the dot does change the image."""
     r, D = _path(2, 0.0)
