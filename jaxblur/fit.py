@@ -356,10 +356,7 @@ def prepare_problem(
 
 
 def monocular(
-    problem: FitProblem,
-    camera: int,
-    rig: StereoRig,
-    depth_sd_mm: float = 1.0,
+    problem: FitProblem, camera: int, rig: StereoRig, depth_sd_mm: float = 1.0
 ) -> FitProblem:
     """The problem restricted to one camera's crop (the other's pixels weighted 0).
 
@@ -792,7 +789,9 @@ def _staged(
     overrides `config.degrees` without recompiling (they are not read inside the jit);
     `best` is a fit of this problem to continue from (its stages' steps are counted).
     `max_steps` lowers every stage's step limit (`FitProblem.step_limit`) without
-    recompiling.
+    recompiling. A stage that a higher degree continues stops at the looser
+    `_STAGE_STALL`; if the degree kept is such a stage, it is finished at the problem's
+    own `stall_chi2` from where it stopped (the polish) before the arc and the bound.
     Stopping early: on Table 1's 29 captures × 4 starts, a degree that did not improve on
     the last never led to a better AIC at the next, and skipping it saves the longest
     stages (degree 6 often runs to `max_steps` when degree 4 already fits).

@@ -321,7 +321,7 @@ def _race(prep, ks, run, lowest, which, best=None, best_problem=None):
                 mono = run(mono, None, **kw)
             else:
                 # The lowest degree only brings the path near: it stops at the looser
-                # `fit.MONO_STALL`; the next goes on from it at the usual threshold.
+                # `MONO_STALL`; the next goes on from it at the usual threshold.
                 loose = [
                     dataclasses.replace(m, stall_chi2=jnp.full_like(m.stall_chi2, MONO_STALL))
                     for m in mono

@@ -158,7 +158,8 @@ class Crop(eqx.Module):
     anti-aliasing footprint: use `window_for`. None evaluates every pixel.
 
     ring (static): how many pixels per sub-sample the pose Jacobian is evaluated at (its
-    ring of partly covered pixels; see `ring_for`). None: a bound from the window alone.
+    ring of partly covered pixels; see `ring_for`). None: a bound from the window, or
+    without one from the crop's perimeter (`_ring_size`).
     """
 
     origin: Float[Array, "3"]
