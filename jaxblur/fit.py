@@ -538,7 +538,7 @@ class _StallingLM(optx.LevenbergMarquardt):
     It stops one step sooner when the Gauss–Newton model at an accepted point predicts
     less than `_CHI2_STALL` for the next step: the same bound without evaluating the step
     (an image and a Jacobian) to confirm it. On Table 1's 30 captures: the kept fits'
-    steps 697 → 588 in all (median 20 → 16.5), every path within 0.003 mm of before.
+    steps 697 → 588 in all (median 20 → 16.5), every dot's error within 0.003 mm of before.
     """
 
     def step(self, fn, y, args, options, state, tags):
