@@ -516,8 +516,9 @@ def _pose_natural(origin, r, D):
 
 
 def _coverage_kernel_jac(planes, ok, origin, radius, r, D):
-    """Box-edge coverage and its pose Jacobian in natural coordinates: (S, h, w) planes →
-    coverage (h, w), N (5, h, w), T5 (5, 6), with ∂cov/∂(r, D) = Σ_q N_q T5[q].
+    """The box-edge coverage's pose Jacobian in natural coordinates: (S, h, w) planes →
+    N (5, h, w), T5 (5, 6), with ∂cov/∂(r, D) = Σ_q N_q T5[q] (the coverage itself is
+    `_coverage_kernel`'s, which `_sweep` computes first to find the ring).
 
     Forward-mode by hand: the derivative of the coverage with respect to the plane
     quantities (p, p_u, p_v) once per pixel, then along five natural directions: δo (3)
@@ -546,7 +547,7 @@ def _coverage_kernel_jac(planes, ok, origin, radius, r, D):
     E = Cu * Cu + Cv * Cv
     kap = 1.0 / (24.0 * radius)
     xd = (radius - rho) * rho * ig - kap * E * ig * inv_rho  # see `_coverage_kernel`
-    f, f_x, f_a, f_b = _trapezoid_cdf_grad(xd, jnp.abs(A) * ig, jnp.abs(B) * ig)
+    _, f_x, f_a, f_b = _trapezoid_cdf_grad(xd, jnp.abs(A) * ig, jnp.abs(B) * ig)
     live = valid & ok_g
     # Back to (ρ, A, B, Cu, Cv), then to (p, p_u, p_v).
     ig2 = ig * ig
@@ -576,10 +577,9 @@ def _coverage_kernel_jac(planes, ok, origin, radius, r, D):
     )
     # Five planes (5, S, h, w): the pixel axis stays the minor, vectorised one.
     blk = jnp.stack([jnp.where(live, n, 0.0) for n in nat])
-    cov = jnp.where(live, f, 0.0)
     # ω_z's plane o_x N_1 − o_y N_0 (see above) goes into the rows of δo_x and δo_y.
     T5 = jnp.stack([T[0] - o[1] * T[5], T[1] + o[0] * T[5], T[2], T[3], T[4]])
-    return jnp.mean(cov, axis=0), jnp.mean(blk, axis=1), T5
+    return jnp.mean(blk, axis=1), T5
 
 
 def _coverage_kernel(planes, ok, origin, radius, r, D, edge: str):
@@ -791,7 +791,7 @@ def _sweep(crop: Crop, target: DotTarget, r_sub, D_sub, edge: str, *, jac=False,
         pg = jnp.moveaxis(flat_planes[:, pixel], 1, 0).reshape((c,) + planes.shape[:2] + (1, K))
         okg = jnp.moveaxis(flat_ok[:, pixel], 1, 0).reshape((c,) + ok.shape[:1] + (1, K))
         kern = lambda p, k, r, D: _coverage_kernel_jac(p, k, origin, radius, r, D)  # noqa: E731
-        _, blk, T5 = jax.vmap(kern)(pg, okg, rr, DD)
+        blk, T5 = jax.vmap(kern)(pg, okg, rr, DD)
         used = jnp.arange(K)[None, :] < count[:, None]
         return jnp.where(used[:, None], blk[:, :, 0], 0.0), pixel, T5
 
