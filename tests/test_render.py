@@ -135,12 +135,24 @@ def test_window_equals_every_pixel_including_dot_partly_outside(rig, target):
     np.testing.assert_allclose(jnp.moveaxis(j1[..., 3:], 0, -2) / m, Jf[1], atol=1e-12)
 
 
+def _check_ring(crop, target, r_sub, D_sub, J_ref, at_least: int):
+    """The crop's ring holds every partly covered pixel (more than `at_least` of them),
+    its Jacobian equals `J_ref`, and a ring of half that count does not (so the
+    comparison can fail)."""
+    each = jax.jit(render._coverage_samples, static_argnums=4)(crop, target, r_sub, D_sub, "box")
+    partly = int(jnp.max(jnp.sum((each > 0) & (each < 1), axis=(1, 2))))
+    assert at_least < partly <= render._ring_size(crop)
+    for x, y in zip(_jac(crop, target, r_sub, D_sub), J_ref, strict=True):
+        np.testing.assert_allclose(x, y, atol=1e-12, rtol=0)
+    short = _jac(crop.with_ring(partly // 2), target, r_sub, D_sub)
+    assert float(jnp.max(jnp.abs(short[1] - J_ref[1]))) > 1e-3
+
+
 @pytest.mark.parametrize(("tilt", "supersample"), [((0.25, -0.15), 1), ((1.05, 0.3), 2)])
 def test_ring_holds_every_partly_covered_pixel(rig, target, tilt, supersample):
     """The pose Jacobian is evaluated on each sample's ring of partly covered pixels
     (`Crop.ring`, sized by `ring_for`): for a dot tilted by 17° and by 62°, and a
-    supersampled crop, the ring holds them all and the Jacobian equals the full one; a
-    ring too small to hold them does not (so the comparison can fail)."""
+    supersampled crop, the ring holds them all and the Jacobian equals the full one."""
     r, D = _path(2, 3.0, tilt=tilt)
     cam = rig.left
     r_sub, D_sub = render.substep_poses(r, D, 2)
@@ -148,14 +160,8 @@ def test_ring_holds_every_partly_covered_pixel(rig, target, tilt, supersample):
     crop = full.with_window(render.window_for(cam, target, D_sub)).with_ring(
         render.ring_for(cam, target, D_sub, supersample=supersample)
     )
-    each = jax.jit(render._coverage_samples, static_argnums=4)(crop, target, r_sub, D_sub, "box")
-    partly = int(jnp.max(jnp.sum((each > 0) & (each < 1), axis=(1, 2))))
-    assert 40 < partly <= crop.ring
-    Jr, Jf = _jac(crop, target, r_sub, D_sub), _jac(full, target, r_sub, D_sub)
-    for x, y in zip(Jr, Jf, strict=True):
-        np.testing.assert_allclose(x, y, atol=1e-12, rtol=0)
-    short = _jac(crop.with_ring(partly // 2), target, r_sub, D_sub)
-    assert float(jnp.max(jnp.abs(short[1] - Jf[1]))) > 1e-3
+    assert render._ring_size(crop) == crop.ring
+    _check_ring(crop, target, r_sub, D_sub, _jac(full, target, r_sub, D_sub), at_least=40)
 
 
 def test_ring_of_a_dot_larger_than_its_crop(rig, target):
@@ -173,14 +179,7 @@ def test_ring_of_a_dot_larger_than_its_crop(rig, target):
             argnums=(0, 1),
         )
     )
-    Jp = plain(r_sub, D_sub)
-    for x, y in zip(_jac(crop, target, r_sub, D_sub), Jp, strict=True):
-        np.testing.assert_allclose(x, y, atol=1e-12, rtol=0)
-    each = jax.jit(render._coverage_samples, static_argnums=4)(crop, target, r_sub, D_sub, "box")
-    partly = int(jnp.max(jnp.sum((each > 0) & (each < 1), axis=(1, 2))))
-    assert 10 < partly <= render._ring_size(crop)
-    short = _jac(crop.with_ring(partly // 2), target, r_sub, D_sub)
-    assert float(jnp.max(jnp.abs(short[1] - Jp[1]))) > 1e-3
+    _check_ring(crop, target, r_sub, D_sub, plain(r_sub, D_sub), at_least=10)
 
 
 def test_window_too_small_is_not_the_full_render(rig, target):
