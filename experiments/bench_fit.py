@@ -7,7 +7,9 @@ method started from the same initial path. Timed after compilation, side by side
 
 - what `jaxblur fit` runs for a dot: the two view starts (each from a monocular fit)
   racing at degree 2, the winner's higher degrees and the arc (`pipeline._multistart`,
-  default `starts=2`): the headline, fit_s_per_target;
+  default `starts=2`), the starts in `pipeline.default_workers()` threads: the
+  headline, fit_s_per_target; and the same with the starts one after another
+  (workers=1, "fit_capture, 1 worker");
 - `fit.solve` with the default `FitConfig` from the streak-end start alone (the
   `--starts 1` fit; its steps are median_steps), and the same `solve` with
   `FitConfig(solver="jaxopt")`;
@@ -28,6 +30,7 @@ method started from the same initial path. Timed after compilation, side by side
 The last printed line is one JSON object: fit_s_per_target (default starts), compile_s,
 median_steps (of one default fit), single_start_s_per_target, multistart_median_steps
 (summed over every fit a dot gets: the race, the monocular fits, the winner's stages),
+workers (threads for a dot's starts) and vs_one_worker (the 1-worker time / the default),
 vs_scipy and vs_generic (time ratios against "block"; with scipy capped, as in --quick,
 vs_scipy is a lower bound), vs_jaxopt (jaxopt / default time), per-method rows. Goals:
 ≤ 0.5 s a dot after compilation, compile ≤ 30 s, ≤ 25 steps, ≥ 20× scipy.
@@ -51,7 +54,7 @@ import jaxblur  # noqa: F401  (float64)
 from jaxblur.fit import FitConfig, FitProblem, initial_params, residuals, solve
 from jaxblur.io import load_capture
 from jaxblur.metrics import path_error
-from jaxblur.pipeline import _multistart, prepare_capture
+from jaxblur.pipeline import _multistart, default_workers, prepare_capture
 from jaxblur.rotation import euler_to_matrix
 from jaxblur.synth import synthesize
 
@@ -255,8 +258,10 @@ def main(argv: list[str] | None = None) -> dict:
         }
 
     # The headline: what `jaxblur fit` runs for each dot, the default fit from its default
-    # starts (`pipeline._multistart`, steps summed over the starts and monocular fits).
-    def pipeline_fit(k):
+    # starts (`pipeline._multistart`, steps summed over the starts and monocular fits),
+    # the starts in `default_workers()` threads as `jaxblur fit` runs them; and the same
+    # one start after another (workers=1), for the ratio.
+    def pipeline_fit(k, workers=None):
         steps = []
 
         def run(ps, degrees=None, best=None, **kw):
@@ -268,12 +273,14 @@ def main(argv: list[str] | None = None) -> dict:
             )
             return out
 
-        (res,) = _multistart(prep, [k], run)
+        (res,) = _multistart(prep, [k], run, workers=workers)
         return dataclasses.replace(res, steps=sum(steps))
 
     _, first = _timed(pipeline_fit, 0)
     runs = [_timed(pipeline_fit, j) for j in range(k)]
     record("fit_capture (default)", runs, first - runs[0][1], lambda r: int(r.steps), lambda r: r.D)
+    runs = [_timed(pipeline_fit, j, 1) for j in range(k)]
+    record("fit_capture, 1 worker", runs, None, lambda r: int(r.steps), lambda r: r.D)
 
     # One start: fit.solve with the default config; and jaxopt through the same `solve`
     # (same config, same staging, same uncertainty step).
@@ -340,6 +347,8 @@ def main(argv: list[str] | None = None) -> dict:
         "median_steps": head["median_steps"],
         "single_start_s_per_target": head["fit_s"],
         "multistart_median_steps": multi["median_steps"],
+        "workers": default_workers(),
+        "vs_one_worker": rows["fit_capture, 1 worker"]["fit_s"] / multi["fit_s"],
         "vs_scipy": rows["scipy trf, NumPy port"]["fit_s"] / block,
         "vs_generic": rows["LM, generic jvp"]["fit_s"] / block,
         "vs_jaxopt": rows["solve, jaxopt"]["fit_s"] / head["fit_s"],

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,6 +43,7 @@ __all__ = [
     "PreparedCapture",
     "prepare_capture",
     "fit_capture",
+    "default_workers",
     "result_dict",
     "add_fit_arguments",
     "add_demo_arguments",
@@ -295,11 +298,13 @@ MONO_STEPS = 30
 MONO_STALL = 2.0
 
 
-def _race(prep, ks, run, lowest, which, best=None, best_problem=None):
+def _race(prep, ks, run, lowest, which, best=None, best_problem=None, workers=1):
     """Race dots `ks` from the starts named in `which` ("ends", "depth", "left", "right";
     see `_multistart`) at degrees `lowest`: the winning fit and problem of each dot.
     `best`/`best_problem`: earlier winners to race against (raced first: a later start
-    wins an AIC tie, `_second_wins`)."""
+    wins an AIC tie, `_second_wins`). Each start's fits (a view start's monocular stages,
+    then its race fit) are independent of the other starts': with `workers` > 1 they run
+    in that many threads (XLA runs a small fit's ops on one core, and releases the GIL)."""
     first = [prep.problems[k] for k in ks]
     # A view start needs the image path's shape, not its finest detail: the monocular
     # fits stop at the second-lowest candidate degree (4). On Table 1's 30 captures the
@@ -307,12 +312,16 @@ def _race(prep, ks, run, lowest, which, best=None, best_problem=None):
     # was worse (3 px seeds 5 and 9: 0.20 and 0.43 mm against 0.02 and 0.14).
     cfg = prep.config or FitConfig()
     mono_degrees = sorted(set(cfg.degrees))[:2] if lowest is not None else None
-    cands = []
-    for name in which:
+    # The race's fits are final only when there are no higher stages (`lowest` None);
+    # otherwise they only compare starts, and stop at RACE_STEPS (the winner goes on).
+    race_kw = {} if lowest is None else {"uncertainty": False, "max_steps": RACE_STEPS}
+
+    def start(name):
+        """One start's problems for dots `ks`, and their race fits."""
         if name == "ends":
-            cands.append(first)
+            ps = first
         elif name == "depth":
-            cands.append([prep.alternatives[k] for k in ks])
+            ps = [prep.alternatives[k] for k in ks]
         else:
             c = ("left", "right").index(name)
             mono = [monocular(p, c, prep.capture.rig) for p in first]
@@ -327,23 +336,25 @@ def _race(prep, ks, run, lowest, which, best=None, best_problem=None):
                     for m in mono
                 ]
                 mono = run(mono, mono_degrees[1:], run(loose, mono_degrees[:1], **kw), **kw)
-            cands.append(
-                [
-                    prep.problem_for(
-                        k,
-                        np.asarray(m.r),
-                        _view_start(prep.capture, prep.targets[k], np.asarray(m.D), c),
-                    )
-                    for k, m in zip(ks, mono, strict=True)
-                ]
-            )
-    # The race's fits are final only when there are no higher stages (`lowest` None);
-    # otherwise they only compare starts, and stop at RACE_STEPS (the winner goes on).
-    kw = {} if lowest is None else {"uncertainty": False, "max_steps": RACE_STEPS}
-    fits = [run(ps, lowest, arc=False, **kw) for ps in cands]
+            ps = [
+                prep.problem_for(
+                    k,
+                    np.asarray(m.r),
+                    _view_start(prep.capture, prep.targets[k], np.asarray(m.D), c),
+                )
+                for k, m in zip(ks, mono, strict=True)
+            ]
+        return ps, run(ps, lowest, arc=False, **race_kw)
+
+    if workers > 1 and len(which) > 1:
+        with ThreadPoolExecutor(min(workers, len(which))) as pool:
+            raced = list(pool.map(start, which))
+    else:
+        raced = [start(name) for name in which]
     if best is None:
-        best, best_problem, cands, fits = list(fits[0]), list(cands[0]), cands[1:], fits[1:]
-    for ps, rs in zip(cands, fits, strict=True):
+        (best_problem, best), raced = raced[0], raced[1:]
+        best, best_problem = list(best), list(best_problem)
+    for ps, rs in raced:
         for j, (p, r) in enumerate(zip(ps, rs, strict=True)):
             if _second_wins(best[j], r):
                 best[j], best_problem[j] = r, p
@@ -355,7 +366,19 @@ def _fits_badly(r: FitResult) -> bool:
     return not (bool(r.converged) and float(r.residual_rms) <= FALLBACK_RMS * float(r.noise_sigma))
 
 
-def _multistart(prep: PreparedCapture, ks: list[int], run, starts: int = 2) -> list[FitResult]:
+def default_workers() -> int:
+    """Threads for a dot's starts (`fit_capture(workers=)`): the CPU cores this process
+    may use, at most 4 (the most starts raced at once)."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        n = os.cpu_count() or 1
+    return max(1, min(n, 4))
+
+
+def _multistart(
+    prep: PreparedCapture, ks: list[int], run, starts: int = 2, workers: int | None = None
+) -> list[FitResult]:
     """Fit dots `ks` of a prepared capture from several starts each; keep the smallest AIC.
 
     The starts: for each camera, the path of a fit to that camera's crop alone
@@ -377,7 +400,9 @@ def _multistart(prep: PreparedCapture, ks: list[int], run, starts: int = 2) -> l
     The winner alone gets the arc stage (`FitConfig.arc`), as do fits from one start.
     `run(problems, degrees=None, best=None, **kw)` fits a list of problems (one by one,
     or as one batch; the keywords as for `fit.solve`: `arc`, `uncertainty`) and returns
-    their results. The monocular and race fits skip the uncertainty.
+    their results. The monocular and race fits skip the uncertainty. The starts of a
+    race run in `workers` threads (None: `default_workers()`), so `run` must be safe to
+    call from several threads at once (`fit.solve` and `fit.fit_batch` are).
     """
     if starts not in STARTS:
         raise ValueError(f"`starts={starts!r}` must be one of {STARTS}")
@@ -385,7 +410,8 @@ def _multistart(prep: PreparedCapture, ks: list[int], run, starts: int = 2) -> l
     race = cfg.path == "poly" and cfg.degree == "auto"
     lowest = [min(cfg.degrees)] if race else None
     which = {1: ("ends",), 2: ("left", "right"), 4: ("ends", "depth", "left", "right")}
-    best, best_problem = _race(prep, ks, run, lowest, which[starts])
+    workers = default_workers() if workers is None else workers
+    best, best_problem = _race(prep, ks, run, lowest, which[starts], workers=workers)
     bad = [j for j, b in enumerate(best) if _fits_badly(b)] if starts == 2 else []
     if bad:
         # The stereo starts, for the dots that neither view start fits (a monocular fit
@@ -398,6 +424,7 @@ def _multistart(prep: PreparedCapture, ks: list[int], run, starts: int = 2) -> l
             ("ends", "depth"),
             best=[best[j] for j in bad],
             best_problem=[best_problem[j] for j in bad],
+            workers=workers,
         )
         for j, r, p in zip(bad, more, more_problem, strict=True):
             best[j], best_problem[j] = r, p
@@ -417,18 +444,22 @@ def fit_capture(
     batch: bool = False,
     progress: bool = True,
     starts: int = 2,
+    workers: int | None = None,
 ) -> tuple[list[FittedTarget], list[dict]]:
     """Detect, match and fit every dot of a capture (`prepare_capture`, then the fits).
 
     Each dot is fitted from `starts` starts (2: the two view starts, with the stereo
     starts as a fallback; 4: all four; 1: the streak-end start; see `_multistart`) and
-    the fit with the smallest AIC is kept. Returns (fitted targets, skipped targets with
-    reasons). `batch=True` fits all dots at once with `fit.fit_batch` (vmapped, sharded
-    over devices); otherwise one by one with a progress bar. A fit that did not converge
-    warns and keeps `converged=False`.
+    the fit with the smallest AIC is kept; a dot's starts run in `workers` threads (None:
+    `default_workers()`, the usable CPU cores up to 4; 1: one after another). Returns
+    (fitted targets, skipped targets with reasons). `batch=True` fits all dots at once
+    with `fit.fit_batch` (vmapped, sharded over devices); otherwise one by one with a
+    progress bar. A fit that did not converge warns and keeps `converged=False`.
     """
     if starts not in STARTS:
         raise ValueError(f"`fit_capture(starts={starts!r})` must be one of {STARTS}")
+    if workers is not None and workers < 1:
+        raise ValueError(f"`fit_capture(workers={workers!r})` must be at least 1")
     config = FitConfig() if config is None else config
     prep = prepare_capture(capture, config, moments=moments)
     usable, windows, problems, skipped = prep.targets, prep.windows, prep.problems, prep.skipped
@@ -444,7 +475,7 @@ def fit_capture(
             return [jax.tree.map(lambda x, k=k: x[k], res) for k in range(len(ps))]
 
         t0 = time.perf_counter()
-        res = _multistart(prep, list(range(len(problems))), run, starts)
+        res = _multistart(prep, list(range(len(problems))), run, starts, workers)
         jax.block_until_ready(res)
         dt = (time.perf_counter() - t0) / len(problems)
         for k, (tg, win) in enumerate(zip(usable, windows, strict=True)):
@@ -461,7 +492,7 @@ def fit_capture(
 
         for k, (tg, win) in enumerate(zip(usable, windows, strict=True)):
             t0 = time.perf_counter()
-            (res,) = _multistart(prep, [k], run, starts)
+            (res,) = _multistart(prep, [k], run, starts, workers)
             jax.block_until_ready(res)
             dt = time.perf_counter() - t0
             fitted.append(FittedTarget(k, tg, win, res, dt, model_name(config, res)))
@@ -541,7 +572,15 @@ def _fit_from_args(capture: Capture, args) -> tuple[list[FittedTarget], list[dic
         batch=args.batch,
         progress=not args.quiet,
         starts=args.starts,
+        workers=args.workers,
     )
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a positive integer")
+    return value
 
 
 def _add_common(p: argparse.ArgumentParser):
@@ -563,6 +602,12 @@ def _add_common(p: argparse.ArgumentParser):
         choices=STARTS,
         help="starts per dot: 2 (default: the two view starts), 4 (also both stereo "
         "starts, always) or 1 (the streak-end start alone, fastest); see README",
+    )
+    p.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=None,
+        help="threads for a dot's starts (default: the usable CPU cores, at most 4)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 

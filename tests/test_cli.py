@@ -125,6 +125,12 @@ def test_bad_input_is_one_line_naming_it(folder, tmp_path, capsys, case):
     assert not (broken / "result.json").exists()
 
 
+def test_workers_must_be_a_positive_integer(folder, capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["fit", str(folder), "--workers", "0"])
+    assert "--workers: '0' is not a positive integer" in capsys.readouterr().err
+
+
 def test_demo_prints_the_table(capsys):
     capsys.readouterr()
     assert cli.main(["demo", "--targets", "1", "--blur", "6", "--moments", "8", "--quiet"]) == 0

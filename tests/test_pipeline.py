@@ -14,6 +14,7 @@ import os
 import shutil
 
 import cv2
+import jax
 import numpy as np
 import pytest
 
@@ -216,6 +217,29 @@ def test_starts_must_be_one_two_or_four(run):
         fit_capture(capture, progress=False, starts=3)
 
 
+def test_workers_must_be_positive(run):
+    _, _, capture, _, _, _ = run
+    with pytest.raises(ValueError, match="workers=0"):
+        fit_capture(capture, progress=False, workers=0)
+
+
+def test_starts_in_threads_fit_as_one_after_another(run):
+    """A dot's starts raced in two threads (whatever `default_workers()` is here) give
+    the same fit, bit for bit, as one after another: the threads share compiled
+    functions, never state."""
+    _, _, capture, _, _, _ = run
+    prep = prepare_capture(capture)
+
+    def run_fits(ps, degrees=None, best=None, **kw):
+        best = [None] * len(ps) if best is None else best
+        return [solve(p, degrees=degrees, best=b, **kw) for p, b in zip(ps, best, strict=True)]
+
+    (one,) = _multistart(prep, [0], run_fits, workers=1)
+    (two,) = _multistart(prep, [0], run_fits, workers=2)
+    for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(two), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_no_dot_found_names_the_image(run, tmp_path):
     folder = tmp_path / "blank"
     shutil.copytree(run[0], folder)
@@ -255,7 +279,9 @@ def test_stereo_starts_are_raced_only_when_no_view_start_fits(run):
     assert len(raced) == 2 and all(p is not prep.problems[0] for p in raced)
     res_bad, raced_bad = _race_log(prep, sabotage=True)
     assert len(raced_bad) == 4
-    assert raced_bad[2] is prep.problems[0] and raced_bad[3] is prep.alternatives[0]
+    # The two stereo starts, in either order (a dot's starts run in threads).
+    stereo = {id(prep.problems[0]), id(prep.alternatives[0])}
+    assert {id(p) for p in raced_bad[2:]} == stereo
     # Still one finished fit with its uncertainty (the kept fit's, whichever start won).
     assert bool(res_bad.converged) and np.isfinite(float(res_bad.crlb_mm))
     assert np.isfinite(float(res.crlb_mm))
