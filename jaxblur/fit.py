@@ -777,6 +777,7 @@ def _staged(
     arc: bool | None = None,
     uncertainty: bool = True,
     max_steps: int | None = None,
+    stall_chi2: float | None = None,
 ) -> FitResult:
     """Fit the candidate degrees in turn, each warm-started from the last; stop at the
     first degree whose AIC is no better than the best so far; then (`arc`, default
@@ -789,7 +790,8 @@ def _staged(
     overrides `config.degrees` without recompiling (they are not read inside the jit);
     `best` is a fit of this problem to continue from (its stages' steps are counted).
     `max_steps` lowers every stage's step limit (`FitProblem.step_limit`) without
-    recompiling. A stage that a higher degree continues stops at the looser
+    recompiling; `stall_chi2` replaces the problem's `FitProblem.stall_chi2` the same way.
+    A stage that a higher degree continues stops at the looser
     `_STAGE_STALL`; if the degree kept is such a stage, it is finished at the problem's
     own `stall_chi2` from where it stopped (the polish) before the arc and the bound.
     Stopping early: on Table 1's 29 captures × 4 starts, a degree that did not improve on
@@ -799,6 +801,9 @@ def _staged(
     if max_steps is not None:
         limit = jnp.full_like(problem.step_limit, min(int(max_steps), NO_STEP_LIMIT))
         problem = dataclasses.replace(problem, step_limit=limit)
+    if stall_chi2 is not None:
+        stall = jnp.full_like(problem.stall_chi2, float(stall_chi2))
+        problem = dataclasses.replace(problem, stall_chi2=stall)
     if config.path != "poly" or config.degree != "auto":
         res = run(problem, config)
         return bound(problem, res) if uncertainty else res
@@ -861,6 +866,7 @@ def solve(
     arc: bool | None = None,
     uncertainty: bool = True,
     max_steps: int | None = None,
+    stall_chi2: float | None = None,
 ) -> FitResult:
     """Fit one target: LM from the problem's initial path, then the Fisher covariance.
 
@@ -873,7 +879,9 @@ def solve(
     `uncertainty=False` skips the covariance (D_cov, D_sd and crlb_mm are NaN): for fits
     that only start or compare others. `max_steps` caps each LM solve below
     `config.max_steps` without recompiling (a capped fit is not converged; optimistix
-    only): for fits that only compare starts.
+    only): for fits that only compare starts. `stall_chi2` replaces the problem's χ²
+    stall threshold (`FitProblem.stall_chi2`, optimistix only), also without recompiling:
+    for fits that only start others.
     """
     return _staged(
         _solve_jit,
@@ -885,6 +893,7 @@ def solve(
         arc,
         uncertainty,
         max_steps,
+        stall_chi2,
     )
 
 
@@ -928,14 +937,15 @@ def fit_batch(
     arc: bool | None = None,
     uncertainty: bool = True,
     max_steps: int | None = None,
+    stall_chi2: float | None = None,
 ) -> FitResult:
     """Fit a stacked batch of problems (`stack_problems`), vmapped and sharded over devices.
 
     The batch axis is split over `devices` (default: all of `jax.devices()`, across hosts
     when `jax.distributed` is initialised) with a `NamedSharding`; the batch is padded to a
     multiple of the device count and the padding dropped from the result. `degrees`,
-    `best` (a stacked result of the same batch), `arc`, `uncertainty` and `max_steps` are
-    as for `solve`.
+    `best` (a stacked result of the same batch), `arc`, `uncertainty`, `max_steps` and
+    `stall_chi2` are as for `solve`.
     """
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
@@ -954,6 +964,15 @@ def fit_batch(
     shard = NamedSharding(mesh, PartitionSpec("batch"))
     problems = jax.device_put(problems, shard)
     out = _staged(
-        _batch_jit, _bound_batch, problems, config, degrees, best, arc, uncertainty, max_steps
+        _batch_jit,
+        _bound_batch,
+        problems,
+        config,
+        degrees,
+        best,
+        arc,
+        uncertainty,
+        max_steps,
+        stall_chi2,
     )
     return jax.tree.map(lambda x: x[:b], out)

@@ -331,11 +331,8 @@ def _race(prep, ks, run, lowest, which, best=None, best_problem=None, workers=1)
             else:
                 # The lowest degree only brings the path near: it stops at the looser
                 # `MONO_STALL`; the next goes on from it at the usual threshold.
-                loose = [
-                    dataclasses.replace(m, stall_chi2=jnp.full_like(m.stall_chi2, MONO_STALL))
-                    for m in mono
-                ]
-                mono = run(mono, mono_degrees[1:], run(loose, mono_degrees[:1], **kw), **kw)
+                near = run(mono, mono_degrees[:1], stall_chi2=MONO_STALL, **kw)
+                mono = run(mono, mono_degrees[1:], near, **kw)
             ps = [
                 prep.problem_for(
                     k,
@@ -399,10 +396,11 @@ def _multistart(
     full staged fit had the lowest AIC, and the higher-degree stages are the long ones.
     The winner alone gets the arc stage (`FitConfig.arc`), as do fits from one start.
     `run(problems, degrees=None, best=None, **kw)` fits a list of problems (one by one,
-    or as one batch; the keywords as for `fit.solve`: `arc`, `uncertainty`) and returns
-    their results. The monocular and race fits skip the uncertainty. The starts of a
-    race run in `workers` threads (None: `default_workers()`), so `run` must be safe to
-    call from several threads at once (`fit.solve` and `fit.fit_batch` are).
+    or as one batch; the keywords as for `fit.solve`: `arc`, `uncertainty`,
+    `max_steps`, `stall_chi2`) and returns their results. The monocular and race fits
+    skip the uncertainty. The starts of a race run in `workers` threads (None:
+    `default_workers()`), so `run` must be safe to call from several threads at once
+    (`fit.solve` and `fit.fit_batch` are).
     """
     if starts not in STARTS:
         raise ValueError(f"`starts={starts!r}` must be one of {STARTS}")

@@ -223,6 +223,22 @@ def test_non_convergence_is_reported(scene, fits):
     np.testing.assert_array_equal(np.asarray(roomy.D), np.asarray(free.D))
 
 
+def test_stall_threshold_is_a_keyword_of_solve(scene):
+    """`solve(stall_chi2=)` is the problem's `stall_chi2` replaced (no recompilation):
+    the same fit as the replaced problem's; a threshold above any step's gain stops at
+    the first accepted step, one below the default runs longer."""
+    _, problems, _, _, _ = scene
+    kw = dict(degrees=[2], arc=False, uncertainty=False)
+    p = problems[1]
+    default = solve(p, **kw)
+    loose = solve(p, stall_chi2=1e12, **kw)
+    assert int(loose.steps) == 1 and bool(loose.converged)
+    replaced = dataclasses.replace(p, stall_chi2=jnp.full_like(p.stall_chi2, 1e12))
+    np.testing.assert_array_equal(np.asarray(solve(replaced, **kw).D), np.asarray(loose.D))
+    tight = solve(p, stall_chi2=1e-9, **kw)
+    assert int(tight.steps) > int(default.steps) > 1
+
+
 def test_monocular_fit_finds_the_view_path(scene):
     """One camera's crop alone fixes the dot's image path in that camera (the start that
     `pipeline` builds from each view): the path projected into that camera matches the
