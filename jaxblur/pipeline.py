@@ -273,6 +273,13 @@ STARTS = (1, 2, 4)
 # starts' winners measured 0.97–1.09 σ at degree 2 on Table 1's 30 captures, and a monocular
 # fit that went astray (3 px seed 4, left view: 5.6 σ, 4.5 mm off) is far above it.
 FALLBACK_RMS = 1.25
+# A kept fit whose residual RMS exceeds this multiple of the background σ warns: the fit
+# weights every pixel by that σ, so its D_sd and bound hold only where the residuals are
+# at the noise. Measured (experiments/robustness.py, 10 px, 3 seeds a variant): 1.00 on
+# canonical, dark, σ = 4, 16-bit, 8-moment and 3 mm captures (Table 1's 30: 0.96–1.05);
+# with shot noise (gain 0.05: σ ≈ 3.7 on the dot against 2 on the background) 1.09–1.16,
+# and errors 1.40× the bound.
+MISFIT_RMS = 1.1
 # The race's fits at the lowest degree stop after this many LM steps. On Table 1's 30
 # captures the winning start's race fit took 4–11 steps; the four losers that took more
 # than 20 (34, 52, 87 and 92 steps: a start in the wrong basin grinding on, most of such a
@@ -500,10 +507,20 @@ def fit_capture(
             )
         bar.close()
     for f in fitted:
-        if not bool(f.result.converged):
+        r = f.result
+        if not bool(r.converged):
             warnings.warn(
-                f"target {f.id}: the fit did not converge in {int(f.result.steps)} steps; "
+                f"target {f.id}: the fit did not converge in {int(r.steps)} steps; "
                 "written with converged=false",
+                stacklevel=2,
+            )
+        elif float(r.residual_rms) > MISFIT_RMS * float(r.noise_sigma):
+            warnings.warn(
+                f"target {f.id}: residual RMS {float(r.residual_rms):.2f} is "
+                f"{float(r.residual_rms) / float(r.noise_sigma):.2f}× the background noise σ "
+                f"{float(r.noise_sigma):.2f}: the model does not explain the crops to the "
+                "noise (signal-dependent noise, a wrong radius or calibration, another "
+                "object in the crop); its D_sd is then optimistic",
                 stacklevel=2,
             )
     return fitted, skipped

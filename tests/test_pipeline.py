@@ -24,7 +24,13 @@ from jaxblur.detect import DetectionError
 from jaxblur.fit import FitConfig, prepare_problem, solve
 from jaxblur.io import load_capture, write_capture, write_result
 from jaxblur.metrics import path_error
-from jaxblur.pipeline import _multistart, fit_capture, prepare_capture, result_dict
+from jaxblur.pipeline import (
+    MISFIT_RMS,
+    _multistart,
+    fit_capture,
+    prepare_capture,
+    result_dict,
+)
 from jaxblur.render import DotTarget
 
 SEED, BLUR, MOMENTS, N_TARGETS = 1, 6.0, 8, 2
@@ -215,6 +221,25 @@ def test_starts_must_be_one_two_or_four(run):
     _, _, capture, _, _, _ = run
     with pytest.raises(ValueError, match="starts=3"):
         fit_capture(capture, progress=False, starts=3)
+
+
+def test_residuals_above_the_noise_warn(run):
+    """Signal-dependent noise the fit's background σ does not model (shot noise, variance
+    0.2 × the signal: σ ≈ 6 at the dot's peak against 2 on the background) leaves
+    residuals above the noise: the fit warns that its D_sd is optimistic."""
+    _, _, capture, fitted, _, _ = run
+    assert all(
+        float(f.result.residual_rms) <= MISFIT_RMS * float(f.result.noise_sigma) for f in fitted
+    )
+    rng = np.random.default_rng(0)
+
+    def shot(img):
+        signal = np.clip(img - 20.0, 0.0, None)
+        return np.clip(np.round(img + rng.normal(size=img.shape) * np.sqrt(0.2 * signal)), 0, 255)
+
+    noisy = dataclasses.replace(capture, left=shot(capture.left), right=shot(capture.right))
+    with pytest.warns(UserWarning, match=r"residual RMS .*× the background noise σ"):
+        fit_capture(noisy, progress=False)
 
 
 def test_workers_must_be_positive(run):
