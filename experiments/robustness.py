@@ -15,8 +15,10 @@ model holds). Each capture is `jaxblur.synth.synthesize` (high fidelity: 8×8 su
 
 The last printed line is one JSON object: {variant: {"mean_mm", "crlb_mm", "ratio" (mean
 error / mean bound), "worst_ratio", "rms_sigma" (mean residual RMS / σ), "converged",
-"dots"}}. Shot noise (variance growing with the signal) is outside the fit's noise model,
-which weights every pixel by the background's σ: expect ratios and rms_sigma above 1.
+"dots"}}. Shot noise (variance growing with the signal) is outside the default noise
+model, which weights every pixel by the background's σ: expect ratios and rms_sigma above
+1 for "shot"; "shot+gain" fits the same captures with the camera's gain given
+(`fit_capture(gain=)`, `jaxblur fit --gain`), which weights each pixel by its shot noise.
 """
 
 from __future__ import annotations
@@ -43,7 +45,10 @@ VARIANTS: dict[str, dict] = {
     "moments8": {"moments": 8},
     "radius3mm": {"radius_mm": 3.0},
     "shot": {"shot_noise": True, "gain": 0.05},
+    "shot+gain": {"shot_noise": True, "gain": 0.05},
 }
+# name: fit_capture() keywords: the shot-noise capture fitted with its camera's gain known.
+FIT_KW: dict[str, dict] = {"shot+gain": {"gain": 0.05}}
 
 
 def run_variant(name: str, seeds: list[int], blur: float) -> list[dict]:
@@ -54,7 +59,9 @@ def run_variant(name: str, seeds: list[int], blur: float) -> list[dict]:
             folder = Path(tmp) / "capture"
             kw = {"moments": 16, **VARIANTS[name]}
             truth = synthesize(folder, seed=seed, blur_px=blur, n_targets=1, **kw)
-            fitted, skipped = fit_capture(load_capture(folder), progress=False)
+            fitted, skipped = fit_capture(
+                load_capture(folder), progress=False, **FIT_KW.get(name, {})
+            )
         true_D = np.array([m["D_mm"] for m in truth["targets"][0]["moments"]])
         if skipped or not fitted:
             print(f"{name} seed {seed}: skipped {skipped}", file=sys.stderr)

@@ -196,8 +196,10 @@ class FitResult(eqx.Module):
     D_sd: Float[Array, "N 3"]
     crlb_mm: Float[Array, ""]
     photometry: Float[Array, "2 2"]
+    # The whitened residuals' RMS × the background σ: the gray-level RMS where every pixel
+    # has the background's noise (≈ noise_sigma when the noise model holds).
     residual_rms: Float[Array, ""]
-    noise_sigma: Float[Array, ""]
+    noise_sigma: Float[Array, ""]  # the background's σ, mean of the two crops
     steps: Int[Array, ""]
     converged: Bool[Array, ""]
     r0: Float[Array, "N 3"]
@@ -231,6 +233,13 @@ def estimate_noise(crop: np.ndarray, border: int = 3) -> tuple[float, float]:
     return mu, max(sd, 0.5)
 
 
+def _box3(a: np.ndarray) -> np.ndarray:
+    """The 3 × 3 mean of each pixel (edges repeated)."""
+    p = np.pad(a, 1, mode="edge")
+    h, w = a.shape
+    return sum(p[i : i + h, j : j + w] for i in range(3) for j in range(3)) / 9.0
+
+
 def moment_step_px(rig: StereoRig, D: np.ndarray) -> float:
     """The largest image motion (px) between consecutive moments of a path, in either camera
     (what `render.substeps_for` needs to choose the exposure sub-samples)."""
@@ -257,6 +266,7 @@ def prepare_problem(
     substeps: int | None = None,
     window: int | None = None,
     ring: int | None = None,
+    gain: float | None = None,
 ) -> tuple[FitProblem, int]:
     """Build a `FitProblem` from full images, crop windows (u0, v0, w, h) and an initial path.
 
@@ -266,10 +276,17 @@ def prepare_problem(
     `render.ring_for`). Problems that are to be batched, or to share one compilation,
     need the same window and ring: pass common ones.
 
-    Returns (problem, substeps). Pixels clipped at either end of the sensor's range
-    (≤ levels[0] or ≥ levels[1]) get zero weight: a clipped value is not Gaussian about
-    the model, and keeping it would bias the fit.
+    Each pixel is weighted by 1/σ, σ the noise of the crop's background
+    (`estimate_noise`). With the camera's `gain` (gray levels of the file per electron,
+    > 0), by the shot noise as well: σ² = σ_bg² + gain · (I − b), I the observed level
+    smoothed 3 × 3 (a weight that followed the pixel's own noise would bias the fit), b
+    the background, σ² at least σ_bg²/4 (a dark dot). Returns (problem, substeps). Pixels
+    clipped at either end of the sensor's range (≤ levels[0] or ≥ levels[1]) get zero
+    weight: a clipped value is not Gaussian about the model, and keeping it would bias
+    the fit.
     """
+    if gain is not None and not gain >= 0.0:
+        raise ValueError(f"`gain={gain!r}` must be ≥ 0 (gray levels per electron)")
     r0 = np.asarray(r0, dtype=float)
     D0 = np.asarray(D0, dtype=float)
     n = r0.shape[0]
@@ -290,7 +307,11 @@ def prepare_problem(
         ring_px = ring if ring is not None else ring_for(cam, target, D0)
         crop = make_crop(cam, u0, v0, w, h, window=win if win < min(w, h) else None, ring=ring_px)
         b0, s0 = estimate_noise(sub)
-        wt = np.full(sub.shape, 1.0 / s0)
+        if gain:
+            var = s0**2 + gain * (_box3(sub) - b0)
+            wt = 1.0 / np.sqrt(np.maximum(var, 0.25 * s0**2))
+        else:
+            wt = np.full(sub.shape, 1.0 / s0)
         if levels is not None:
             wt[(sub <= levels[0]) | (sub >= levels[1])] = 0.0
         wt[~np.asarray(jnp.all(crop.ok, axis=-1))] = 0.0

@@ -135,6 +135,7 @@ class PreparedCapture:
     config: FitConfig | None = None
     window: int | None = None
     ring: int | None = None
+    gain: float | None = None
 
     def problem_for(self, k: int, r0: np.ndarray, D0: np.ndarray) -> FitProblem:
         """Dot k's problem (same crops, substeps and window) from the start (r0, D0)."""
@@ -151,16 +152,22 @@ class PreparedCapture:
             substeps=self.substeps,
             window=self.window,
             ring=self.ring,
+            gain=self.gain,
         )[0]
 
 
 def prepare_capture(
-    capture: Capture, config: FitConfig | None = None, *, moments: int | None = None
+    capture: Capture,
+    config: FitConfig | None = None,
+    *,
+    moments: int | None = None,
+    gain: float | None = None,
 ) -> PreparedCapture:
     """Detect and match every dot, triangulate initial paths, and build their problems.
 
     Dots whose streak touches the image border are skipped with a warning (a cut streak
-    would bias the fit) and listed in `skipped`; saturated pixels get zero weight.
+    would bias the fit) and listed in `skipped`; saturated pixels get zero weight. `gain`
+    (gray levels per electron): weight the pixels by shot noise too (`fit.prepare_problem`).
     """
     config = FitConfig() if config is None else config
     n = int(moments or capture.moments)
@@ -222,6 +229,7 @@ def prepare_capture(
         config=config,
         window=window,
         ring=ring,
+        gain=gain,
     )
     for k, (tg, (r0, D0)) in enumerate(zip(usable, inits, strict=True)):
         prep.problems.append(prep.problem_for(k, r0, D0))
@@ -450,6 +458,7 @@ def fit_capture(
     progress: bool = True,
     starts: int = 2,
     workers: int | None = None,
+    gain: float | None = None,
 ) -> tuple[list[FittedTarget], list[dict]]:
     """Detect, match and fit every dot of a capture (`prepare_capture`, then the fits).
 
@@ -459,14 +468,17 @@ def fit_capture(
     `default_workers()`, the usable CPU cores up to 4; 1: one after another). Returns
     (fitted targets, skipped targets with reasons). `batch=True` fits all dots at once
     with `fit.fit_batch` (vmapped, sharded over devices); otherwise one by one with a
-    progress bar. A fit that did not converge warns and keeps `converged=False`.
+    progress bar. A fit that did not converge warns and keeps `converged=False`; one whose
+    residuals exceed the noise (`MISFIT_RMS`) warns. `gain`: the camera's gray levels per
+    electron, to weight the pixels by their shot noise as well (`fit.prepare_problem`;
+    default: the background's σ for every pixel).
     """
     if starts not in STARTS:
         raise ValueError(f"`fit_capture(starts={starts!r})` must be one of {STARTS}")
     if workers is not None and workers < 1:
         raise ValueError(f"`fit_capture(workers={workers!r})` must be at least 1")
     config = FitConfig() if config is None else config
-    prep = prepare_capture(capture, config, moments=moments)
+    prep = prepare_capture(capture, config, moments=moments, gain=gain)
     usable, windows, problems, skipped = prep.targets, prep.windows, prep.problems, prep.skipped
     if not problems:
         return [], skipped
@@ -588,6 +600,7 @@ def _fit_from_args(capture: Capture, args) -> tuple[list[FittedTarget], list[dic
         progress=not args.quiet,
         starts=args.starts,
         workers=args.workers,
+        gain=args.gain,
     )
 
 
@@ -595,6 +608,13 @@ def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"{text!r} is not a positive integer")
+    return value
+
+
+def _nonnegative_float(text: str) -> float:
+    value = float(text)
+    if not value >= 0.0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number ≥ 0")
     return value
 
 
@@ -617,6 +637,13 @@ def _add_common(p: argparse.ArgumentParser):
         choices=STARTS,
         help="starts per dot: 2 (default: the two view starts), 4 (also both stereo "
         "starts, always) or 1 (the streak-end start alone, fastest); see README",
+    )
+    p.add_argument(
+        "--gain",
+        type=_nonnegative_float,
+        default=None,
+        help="camera gain, gray levels per electron: weight pixels by shot noise too "
+        "(default: every pixel at the background's noise)",
     )
     p.add_argument(
         "--workers",

@@ -125,10 +125,13 @@ def test_bad_input_is_one_line_naming_it(folder, tmp_path, capsys, case):
     assert not (broken / "result.json").exists()
 
 
-def test_workers_must_be_a_positive_integer(folder, capsys):
+def test_workers_and_gain_are_checked(folder, capsys):
     with pytest.raises(SystemExit):
         cli.main(["fit", str(folder), "--workers", "0"])
     assert "--workers: '0' is not a positive integer" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["fit", str(folder), "--gain", "-0.1"])
+    assert "--gain: '-0.1' is not a number ≥ 0" in capsys.readouterr().err
 
 
 def test_demo_prints_the_table(capsys):
