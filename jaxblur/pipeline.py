@@ -282,11 +282,12 @@ STARTS = (1, 2, 4)
 # fit that went astray (3 px seed 4, left view: 5.6 σ, 4.5 mm off) is far above it.
 FALLBACK_RMS = 1.25
 # A kept fit whose residual RMS exceeds this multiple of the background σ warns: the fit
-# weights every pixel by that σ, so its D_sd and bound hold only where the residuals are
-# at the noise. Measured (experiments/robustness.py, 10 px, 3 seeds a variant): 1.00 on
-# canonical, dark, σ = 4, 16-bit, 8-moment and 3 mm captures (Table 1's 30: 0.96–1.05);
-# with shot noise (gain 0.05: σ ≈ 3.7 on the dot against 2 on the background) 1.09–1.16,
-# and errors 1.40× the bound.
+# weights every pixel by that σ (or, given the gain, by its shot noise too), so its D_sd
+# and bound hold only where the residuals are at that noise. Measured
+# (experiments/robustness.py, 10 px, 3 seeds a variant): 1.00 on canonical, dark, σ = 4,
+# 16-bit, 8-moment and 3 mm captures (Table 1's 30: 0.96–1.05); with shot noise (gain
+# 0.05: σ ≈ 3.7 on the dot against 2.2 on the background) 1.09–1.16, and errors 1.40× the
+# bound (with `gain=0.05` given: 1.00, and 0.98×).
 MISFIT_RMS = 1.1
 # The race's fits at the lowest degree stop after this many LM steps. On Table 1's 30
 # captures the winning start's race fit took 4–11 steps; the four losers that took more
