@@ -15,10 +15,11 @@ model holds). Each capture is `jaxblur.synth.synthesize` (high fidelity: 8×8 su
 
 The last printed line is one JSON object: {variant: {"mean_mm", "crlb_mm", "ratio" (mean
 error / mean bound), "worst_ratio", "rms_sigma" (mean residual RMS / σ), "converged",
-"dots"}}. Shot noise (variance growing with the signal) is outside the default noise
-model, which weights every pixel by the background's σ: expect ratios and rms_sigma above
-1 for "shot"; "shot+gain" fits the same captures with the camera's gain given
-(`fit_capture(gain=)`, `jaxblur fit --gain`), which weights each pixel by its shot noise.
+"dots", "gain" (the mean shot-noise gain the fits used, None if none)}}. Shot noise
+(variance growing with the signal, gain 0.05 gray levels per electron) three ways: "shot"
+as `jaxblur fit` runs by default (gain="auto": estimated from the residuals of a fit at the
+background's σ, then fitted again with it), "shot,none" at the background's σ alone
+(`--gain none`: expect ratios and rms_sigma above 1), "shot,given" with the true gain.
 """
 
 from __future__ import annotations
@@ -45,10 +46,12 @@ VARIANTS: dict[str, dict] = {
     "moments8": {"moments": 8},
     "radius3mm": {"radius_mm": 3.0},
     "shot": {"shot_noise": True, "gain": 0.05},
-    "shot+gain": {"shot_noise": True, "gain": 0.05},
+    "shot,none": {"shot_noise": True, "gain": 0.05},
+    "shot,given": {"shot_noise": True, "gain": 0.05},
 }
-# name: fit_capture() keywords: the shot-noise capture fitted with its camera's gain known.
-FIT_KW: dict[str, dict] = {"shot+gain": {"gain": 0.05}}
+# name: fit_capture() keywords other than the default (gain="auto"): the shot-noise captures
+# fitted at the background's σ alone, and with the camera's gain given.
+FIT_KW: dict[str, dict] = {"shot,none": {"gain": None}, "shot,given": {"gain": 0.05}}
 
 
 def run_variant(name: str, seeds: list[int], blur: float) -> list[dict]:
@@ -76,6 +79,7 @@ def run_variant(name: str, seeds: list[int], blur: float) -> list[dict]:
             "rms_sigma": float(r.residual_rms) / float(r.noise_sigma),
             "converged": bool(r.converged),
             "seconds": fitted[0].seconds,
+            "gain": fitted[0].gain,
         }
         rows.append(row)
         print(
@@ -92,6 +96,7 @@ def run_variant(name: str, seeds: list[int], blur: float) -> list[dict]:
 def summary(rows: list[dict]) -> dict:
     err = np.array([r["error_mm"] for r in rows])
     bound = np.array([r["crlb_mm"] for r in rows])
+    gains = [r["gain"] for r in rows]
     return {
         "mean_mm": float(err.mean()),
         "crlb_mm": float(bound.mean()),
@@ -100,6 +105,7 @@ def summary(rows: list[dict]) -> dict:
         "rms_sigma": float(np.mean([r["rms_sigma"] for r in rows])),
         "converged": f"{sum(r['converged'] for r in rows)}/{len(rows)}",
         "dots": len(rows),
+        "gain": None if gains[0] is None else float(np.mean(gains)),
     }
 
 
@@ -116,12 +122,14 @@ def main(argv: list[str] | None = None) -> dict:
         rows = run_variant(name, list(range(seeds)), args.blur)
         if rows:
             out[name] = summary(rows)
-    head = ("variant", "mean mm", "bound mm", "ratio", "worst", "RMS/σ")
-    print(" ".join(f"{h:>{w}}" for h, w in zip(head, (10, 8, 9, 6, 6, 6), strict=True)), "conv")
+    head = ("variant", "mean mm", "bound mm", "ratio", "worst", "RMS/σ", "conv")
+    widths = (10, 8, 9, 6, 6, 6, 5)
+    print(" ".join(f"{h:>{w}}" for h, w in zip(head, widths, strict=True)), "gain")
     for name, s in out.items():
+        g = "-" if s["gain"] is None else f"{s['gain']:.4f}"
         print(
             f"{name:10} {s['mean_mm']:>8.4f} {s['crlb_mm']:>9.4f} {s['ratio']:>6.2f} "
-            f"{s['worst_ratio']:>6.2f} {s['rms_sigma']:>6.2f} {s['converged']}"
+            f"{s['worst_ratio']:>6.2f} {s['rms_sigma']:>6.2f} {s['converged']:>5} {g}"
         )
     print(json.dumps(out))
     return out

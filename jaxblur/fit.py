@@ -71,6 +71,7 @@ __all__ = [
     "fit_target",
     "fit_batch",
     "stack_problems",
+    "shot_gain",
 ]
 
 
@@ -931,6 +932,37 @@ def fit_target(
     """`prepare_problem` then `solve`: one target from full images and an initial path."""
     problem, _ = prepare_problem(rig, images, windows, target, r0, D0, config, **kwargs)
     return solve(problem, config)
+
+
+# ----------------------------------------------------------------------------- noise
+def shot_gain(problem: FitProblem, result: FitResult) -> tuple[float, float]:
+    """How the residuals' variance grows with the signal: (gain, its standard error).
+
+    The least-squares line var(o − m) = v₀ + gain · (m − b) through the squared residuals of
+    both crops' weighted pixels, m the model image of the fit `result` (its sub-sample path
+    and photometry, whatever path model it kept), b each camera's fitted background. Where
+    the signal-dependent part of the noise is shot noise, gain estimates the camera's gray
+    levels per electron (`prepare_problem(gain=)`); ≈ 0 where every pixel has the same
+    noise. `problem` is any problem on the same crops (the result's own, or its start's).
+    """
+    xs, ys = [], []
+    for c in range(2):
+        w = np.asarray(problem.weight[c])
+        keep = w > 0
+        if not np.any(keep):
+            continue
+        crop = dataclasses.replace(problem.crops[c], u0=0, v0=0)
+        cov = np.asarray(_coverage_jit(crop, problem.target, result.r_sub, result.D_sub))
+        b, a = np.asarray(result.photometry[c], dtype=float)
+        m = b + a * cov
+        xs.append((m - b)[keep])
+        ys.append((np.asarray(problem.observed[c]) - m)[keep] ** 2)
+    x, y = np.concatenate(xs), np.concatenate(ys)
+    X = np.stack([np.ones_like(x), x], axis=1)
+    coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+    e = y - X @ coef
+    cov_coef = (e @ e) / max(len(y) - 2, 1) * np.linalg.inv(X.T @ X)
+    return float(coef[1]), float(np.sqrt(cov_coef[1, 1]))
 
 
 # ----------------------------------------------------------------------------- batches

@@ -32,6 +32,7 @@ from .fit import (
     moment_step_px,
     monocular,
     prepare_problem,
+    shot_gain,
     solve,
     stack_problems,
 )
@@ -61,6 +62,7 @@ class FittedTarget:
     result: FitResult
     seconds: float
     model: str = ""
+    gain: float | None = None  # the shot-noise gain its pixels were weighted with, if any
 
 
 def model_name(config: FitConfig, result: FitResult) -> str:
@@ -289,6 +291,15 @@ FALLBACK_RMS = 1.25
 # 0.05: σ ≈ 3.7 on the dot against 2.2 on the background) 1.09–1.16, and errors 1.40× the
 # bound (with `gain=0.05` given: 1.00, and 0.98×).
 MISFIT_RMS = 1.1
+# `fit_capture(gain="auto")` (the default) refits a capture with the shot-noise weights of
+# `fit.shot_gain`'s estimate, pooled over its dots, when that estimate is both significant
+# (> AUTO_GAIN_Z standard errors) and large enough to matter (the extra variance it puts
+# on the brightest dot pixels > AUTO_GAIN_VAR × σ²). Measured (10 px, one dot a capture):
+# on Table 1's 30 canonical captures (Gaussian σ = 2) |z| ≤ 1.7 and the extra variance
+# −0.08…+0.11 σ²; on shot-noise captures of gain 0.01 / 0.02 / 0.05 (seeds 0–2) the
+# estimates 0.009–0.012 / 0.018–0.022 / 0.047–0.055, z 5.9–23.5, extra 0.36–2.0 σ².
+AUTO_GAIN_Z = 4.0
+AUTO_GAIN_VAR = 0.2
 # The race's fits at the lowest degree stop after this many LM steps. On Table 1's 30
 # captures the winning start's race fit took 4–11 steps; the four losers that took more
 # than 20 (34, 52, 87 and 92 steps: a start in the wrong basin grinding on, most of such a
@@ -450,6 +461,17 @@ def _multistart(
     return [dataclasses.replace(b, r0=p.r0, D0=p.D0) for b, p in zip(best, first, strict=True)]
 
 
+def _pooled_gain(prep: PreparedCapture, fitted: list[FittedTarget]) -> tuple[float, float, float]:
+    """`fit.shot_gain` over a capture's fitted dots, inverse-variance pooled: (gain, its
+    standard error, the extra variance it gives the brightest dot pixels in units of σ²)."""
+    est = [shot_gain(prep.problems[f.id], f.result) for f in fitted]
+    w = np.array([1.0 / max(se, 1e-300) ** 2 for _, se in est])
+    g = float(np.sum(w * np.array([g for g, _ in est])) / np.sum(w))
+    contrast = max(float(np.max(np.abs(np.asarray(f.result.photometry)[:, 1]))) for f in fitted)
+    var = float(np.mean([float(f.result.noise_sigma) ** 2 for f in fitted]))
+    return g, float(1.0 / np.sqrt(np.sum(w))), g * contrast / var
+
+
 def fit_capture(
     capture: Capture,
     config: FitConfig | None = None,
@@ -459,7 +481,7 @@ def fit_capture(
     progress: bool = True,
     starts: int = 2,
     workers: int | None = None,
-    gain: float | None = None,
+    gain: float | str | None = "auto",
 ) -> tuple[list[FittedTarget], list[dict]]:
     """Detect, match and fit every dot of a capture (`prepare_capture`, then the fits).
 
@@ -470,55 +492,37 @@ def fit_capture(
     (fitted targets, skipped targets with reasons). `batch=True` fits all dots at once
     with `fit.fit_batch` (vmapped, sharded over devices); otherwise one by one with a
     progress bar. A fit that did not converge warns and keeps `converged=False`; one whose
-    residuals exceed the noise (`MISFIT_RMS`) warns. `gain`: the camera's gray levels per
-    electron, to weight the pixels by their shot noise as well (`fit.prepare_problem`;
-    default: the background's σ for every pixel).
+    residuals exceed the noise (`MISFIT_RMS`) warns.
+
+    `gain`, the camera's gray levels per electron, weights each pixel by its shot noise as
+    well as the background's σ (`fit.prepare_problem`). "auto" (default): fit with the
+    background's σ, estimate the gain from the residuals (`fit.shot_gain`, pooled over the
+    dots) and, where it is significant and matters (`AUTO_GAIN_Z`, `AUTO_GAIN_VAR`), fit
+    again with it (each dot's `seconds` then count both fits). None or 0: the background's
+    σ for every pixel. `FittedTarget.gain` says which gain a dot's fit used.
     """
     if starts not in STARTS:
         raise ValueError(f"`fit_capture(starts={starts!r})` must be one of {STARTS}")
     if workers is not None and workers < 1:
         raise ValueError(f"`fit_capture(workers={workers!r})` must be at least 1")
+    if isinstance(gain, str) and gain != "auto":
+        raise ValueError(f"`fit_capture(gain={gain!r})` must be a number ≥ 0, 'auto' or None")
     config = FitConfig() if config is None else config
-    prep = prepare_capture(capture, config, moments=moments, gain=gain)
-    usable, windows, problems, skipped = prep.targets, prep.windows, prep.problems, prep.skipped
-    if not problems:
-        return [], skipped
-    fitted = []
-    if batch:
-
-        def run(ps, degrees=None, best=None, **kw):
-            if best is not None:
-                best = jax.tree.map(lambda *xs: jnp.stack(xs), *best)
-            res = fit_batch(stack_problems(ps), config, degrees=degrees, best=best, **kw)
-            return [jax.tree.map(lambda x, k=k: x[k], res) for k in range(len(ps))]
-
-        t0 = time.perf_counter()
-        res = _multistart(prep, list(range(len(problems))), run, starts, workers)
-        jax.block_until_ready(res)
-        dt = (time.perf_counter() - t0) / len(problems)
-        for k, (tg, win) in enumerate(zip(usable, windows, strict=True)):
-            fitted.append(FittedTarget(k, tg, win, res[k], dt, model_name(config, res[k])))
-    else:
-        bar = _Progress(len(problems), "fitting dots", progress)
-
-        def run(ps, degrees=None, best=None, **kw):
-            best = [None] * len(ps) if best is None else best
-            return [
-                solve(p, config, degrees=degrees, best=b, **kw)
-                for p, b in zip(ps, best, strict=True)
-            ]
-
-        for k, (tg, win) in enumerate(zip(usable, windows, strict=True)):
-            t0 = time.perf_counter()
-            (res,) = _multistart(prep, [k], run, starts, workers)
-            jax.block_until_ready(res)
-            dt = time.perf_counter() - t0
-            fitted.append(FittedTarget(k, tg, win, res, dt, model_name(config, res)))
-            bar.update(
-                f"dot {k}: {fitted[-1].model}, {int(res.steps)} steps"
-                f"{'' if bool(res.converged) else ' NOT converged'}"
-            )
-        bar.close()
+    auto = gain == "auto"
+    kw = dict(moments=moments, batch=batch, progress=progress, starts=starts, workers=workers)
+    fitted, skipped, prep = _fit_all(capture, config, gain=None if auto else gain, **kw)
+    if auto and fitted:
+        g, se, extra = _pooled_gain(prep, fitted)
+        if g > AUTO_GAIN_Z * se and extra > AUTO_GAIN_VAR:
+            if progress:
+                print(
+                    f"the residuals' variance grows with the signal: shot-noise gain "
+                    f"{g:.4g} ± {se:.2g} gray levels per electron; fitting again with it",
+                    file=sys.stderr,
+                )
+            first = {f.id: f.seconds for f in fitted}
+            fitted, skipped, prep = _fit_all(capture, config, gain=g, **kw)
+            fitted = [dataclasses.replace(f, seconds=f.seconds + first[f.id]) for f in fitted]
     for f in fitted:
         r = f.result
         if not bool(r.converged):
@@ -537,6 +541,62 @@ def fit_capture(
                 stacklevel=2,
             )
     return fitted, skipped
+
+
+def _fit_all(
+    capture: Capture,
+    config: FitConfig,
+    *,
+    moments: int | None,
+    batch: bool,
+    progress: bool,
+    starts: int,
+    workers: int | None,
+    gain: float | None,
+) -> tuple[list[FittedTarget], list[dict], PreparedCapture]:
+    """`fit_capture`'s fits at one noise model, without its warnings."""
+    prep = prepare_capture(capture, config, moments=moments, gain=gain)
+    usable, windows, problems, skipped = prep.targets, prep.windows, prep.problems, prep.skipped
+    gain = float(gain) if gain else None
+    if not problems:
+        return [], skipped, prep
+    fitted = []
+    if batch:
+
+        def run(ps, degrees=None, best=None, **kw):
+            if best is not None:
+                best = jax.tree.map(lambda *xs: jnp.stack(xs), *best)
+            res = fit_batch(stack_problems(ps), config, degrees=degrees, best=best, **kw)
+            return [jax.tree.map(lambda x, k=k: x[k], res) for k in range(len(ps))]
+
+        t0 = time.perf_counter()
+        res = _multistart(prep, list(range(len(problems))), run, starts, workers)
+        jax.block_until_ready(res)
+        dt = (time.perf_counter() - t0) / len(problems)
+        for k, (tg, win) in enumerate(zip(usable, windows, strict=True)):
+            fitted.append(FittedTarget(k, tg, win, res[k], dt, model_name(config, res[k]), gain))
+    else:
+        bar = _Progress(len(problems), "fitting dots", progress)
+
+        def run(ps, degrees=None, best=None, **kw):
+            best = [None] * len(ps) if best is None else best
+            return [
+                solve(p, config, degrees=degrees, best=b, **kw)
+                for p, b in zip(ps, best, strict=True)
+            ]
+
+        for k, (tg, win) in enumerate(zip(usable, windows, strict=True)):
+            t0 = time.perf_counter()
+            (res,) = _multistart(prep, [k], run, starts, workers)
+            jax.block_until_ready(res)
+            dt = time.perf_counter() - t0
+            fitted.append(FittedTarget(k, tg, win, res, dt, model_name(config, res), gain))
+            bar.update(
+                f"dot {k}: {fitted[-1].model}, {int(res.steps)} steps"
+                f"{'' if bool(res.converged) else ' NOT converged'}"
+            )
+        bar.close()
+    return fitted, skipped, prep
 
 
 def _moments_list(t, r, D, D_sd=None):
@@ -570,6 +630,7 @@ def result_dict(capture: Capture, fitted: list[FittedTarget], skipped: list[dict
                 "steps": int(res.steps),
                 "residual_rms": float(res.residual_rms),
                 "noise_sigma": float(res.noise_sigma),
+                "noise_gain": f.gain,
                 "crlb_mm": float(res.crlb_mm),
                 "seconds": float(f.seconds),
                 "flags": list(f.target.flags),
@@ -612,10 +673,15 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _nonnegative_float(text: str) -> float:
-    value = float(text)
+def _gain_arg(text: str) -> float | str | None:
+    if text in ("auto", "none"):
+        return None if text == "none" else text
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
     if not value >= 0.0:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number ≥ 0")
+        raise argparse.ArgumentTypeError(f"{text!r} is not 'auto', 'none' or a number ≥ 0")
     return value
 
 
@@ -641,10 +707,11 @@ def _add_common(p: argparse.ArgumentParser):
     )
     p.add_argument(
         "--gain",
-        type=_nonnegative_float,
-        default=None,
-        help="camera gain, gray levels per electron: weight pixels by shot noise too "
-        "(default: every pixel at the background's noise)",
+        type=_gain_arg,
+        default="auto",
+        help="camera gain, gray levels per electron, to weight pixels by shot noise too; "
+        "'auto' (default): estimated from the residuals, used where they show it; "
+        "'none': every pixel at the background's noise",
     )
     p.add_argument(
         "--workers",
@@ -678,6 +745,9 @@ def _run_fit(args) -> int:
     write_result(out, result_dict(capture, fitted, skipped))
     ok = sum(bool(f.result.converged) for f in fitted)
     print(f"wrote {out}: {len(fitted)} dots fitted ({ok} converged), {len(skipped)} skipped")
+    if fitted[0].gain is not None:
+        how = "estimated from the residuals" if args.gain == "auto" else "given"
+        print(f"pixels weighted by shot noise too: gain {fitted[0].gain:.4g} ({how})")
     if args.plot is not None:
         from .plot import plot_fit
 

@@ -131,7 +131,7 @@ def test_workers_and_gain_are_checked(folder, capsys):
     assert "--workers: '0' is not a positive integer" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli.main(["fit", str(folder), "--gain", "-0.1"])
-    assert "--gain: '-0.1' is not a number ≥ 0" in capsys.readouterr().err
+    assert "--gain: '-0.1' is not 'auto', 'none' or a number ≥ 0" in capsys.readouterr().err
 
 
 def test_demo_prints_the_table(capsys):

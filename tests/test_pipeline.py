@@ -223,11 +223,16 @@ def test_starts_must_be_one_two_or_four(run):
         fit_capture(capture, progress=False, starts=3)
 
 
-def test_residuals_above_the_noise_warn_unless_the_gain_is_given(run):
-    """Signal-dependent noise the fit's background σ does not model (shot noise, variance
-    0.2 × the signal: σ ≈ 6 at the dot's peak against 2 on the background) leaves
-    residuals above the noise: the fit warns that its D_sd is optimistic."""
+def test_shot_noise_is_found_and_weighted(run):
+    """Signal-dependent noise (shot noise, variance 0.2 × the signal: σ ≈ 6 at the dot's
+    peak against 2 on the background). Fitted at the background's σ (gain=None), the
+    residuals sit above the noise and the fit warns that its D_sd is optimistic; with the
+    gain given, or estimated from those residuals (the default "auto"), each pixel is
+    weighted by its own noise: the residuals are at the noise again (no warning: the suite
+    turns warnings into errors) and the bound, now on the true noise, is wider than the
+    one that assumed σ everywhere. On Gaussian noise (the fixture) "auto" keeps σ."""
     _, truth, capture, fitted, _, _ = run
+    assert all(f.gain is None for f in fitted)  # the fixture's default fit: no gain found
     assert all(
         float(f.result.residual_rms) <= MISFIT_RMS * float(f.result.noise_sigma) for f in fitted
     )
@@ -239,19 +244,20 @@ def test_residuals_above_the_noise_warn_unless_the_gain_is_given(run):
 
     noisy = dataclasses.replace(capture, left=shot(capture.left), right=shot(capture.right))
     with pytest.warns(UserWarning, match=r"residual RMS .*× the background noise σ"):
-        blind, _ = fit_capture(noisy, progress=False)
-    # With the camera's gain given, each pixel is weighted by its shot noise: the residuals
-    # are at the noise again (no warning: the suite turns warnings into errors), and the
-    # bound, now on the true noise, is wider than the one that assumed σ everywhere (measured
-    # 1.3× and 1.95×; the errors 0.053 / 0.059 mm blind, 0.029 / 0.042 mm with the gain).
-    aware, _ = fit_capture(noisy, progress=False, gain=0.2)
-    for a, b in zip(aware, blind, strict=True):
-        assert float(a.result.residual_rms) <= 1.05 * float(a.result.noise_sigma)
-        assert float(a.result.crlb_mm) > 1.2 * float(b.result.crlb_mm)
-        err = _nearest_error(np.asarray(a.result.D), _true_paths(truth))
-        assert err <= 2.0 * float(a.result.crlb_mm), (err, float(a.result.crlb_mm))
-    with pytest.raises(ValueError, match="gain=-1"):
-        fit_capture(noisy, progress=False, gain=-1.0)
+        blind, _ = fit_capture(noisy, progress=False, gain=None)
+    # Measured: bounds 1.3× and 1.95× the blind ones; errors 0.053 / 0.059 mm blind,
+    # 0.029 / 0.042 mm with the gain given.
+    for gain in (0.2, "auto"):
+        aware, _ = fit_capture(noisy, progress=False, gain=gain)
+        for a, b in zip(aware, blind, strict=True):
+            assert a.gain == pytest.approx(0.2, rel=0.25), a.gain
+            assert float(a.result.residual_rms) <= 1.05 * float(a.result.noise_sigma)
+            assert float(a.result.crlb_mm) > 1.2 * float(b.result.crlb_mm)
+            err = _nearest_error(np.asarray(a.result.D), _true_paths(truth))
+            assert err <= 2.0 * float(a.result.crlb_mm), (gain, err, float(a.result.crlb_mm))
+    for bad in (-1.0, "bogus"):
+        with pytest.raises(ValueError, match=f"gain={bad!r}"):
+            fit_capture(noisy, progress=False, gain=bad)
 
 
 def test_workers_must_be_positive(run):
