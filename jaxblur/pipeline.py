@@ -462,8 +462,13 @@ def _multistart(
 
 
 def _pooled_gain(prep: PreparedCapture, fitted: list[FittedTarget]) -> tuple[float, float, float]:
-    """`fit.shot_gain` over a capture's fitted dots, inverse-variance pooled: (gain, its
-    standard error, the extra variance it gives the brightest dot pixels in units of σ²)."""
+    """`fit.shot_gain` over a capture's converged dots, inverse-variance pooled: (gain, its
+    standard error, the extra variance it gives the brightest dot pixels in units of σ²);
+    (0, inf, 0) without a converged dot (a fit that went astray leaves residuals that say
+    nothing of the noise)."""
+    fitted = [f for f in fitted if bool(f.result.converged)]
+    if not fitted:
+        return 0.0, float("inf"), 0.0
     est = [shot_gain(prep.problems[f.id], f.result) for f in fitted]
     w = np.array([1.0 / max(se, 1e-300) ** 2 for _, se in est])
     g = float(np.sum(w * np.array([g for g, _ in est])) / np.sum(w))
