@@ -938,12 +938,14 @@ def fit_target(
 def shot_gain(problem: FitProblem, result: FitResult) -> tuple[float, float]:
     """How the residuals' variance grows with the signal: (gain, its standard error).
 
-    The least-squares line var(o − m) = v₀ + gain · (m − b) through the squared residuals of
-    both crops' weighted pixels, m the model image of the fit `result` (its sub-sample path
-    and photometry, whatever path model it kept), b each camera's fitted background. Where
+    The weighted least-squares line var(o − m) = v₀ + gain · (m − b) through the squared
+    residuals of both crops' weighted pixels, m the model image of the fit `result` (its
+    sub-sample path and photometry, whatever path model it kept), b each camera's fitted
+    background. Where
     the signal-dependent part of the noise is shot noise, gain estimates the camera's gray
     levels per electron (`prepare_problem(gain=)`); ≈ 0 where every pixel has the same
     noise. `problem` is any problem on the same crops (the result's own, or its start's).
+    (0, inf) where no weighted pixel carries signal (nothing to tell the gain by).
     """
     xs, ys = [], []
     for c in range(2):
@@ -957,12 +959,25 @@ def shot_gain(problem: FitProblem, result: FitResult) -> tuple[float, float]:
         m = b + a * cov
         xs.append((m - b)[keep])
         ys.append((np.asarray(problem.observed[c]) - m)[keep] ** 2)
-    x, y = np.concatenate(xs), np.concatenate(ys)
+    x = np.concatenate(xs) if xs else np.zeros(0)
+    if x.size < 3 or np.ptp(x) <= 0.0:
+        return 0.0, float("inf")
+    y = np.concatenate(ys)
     X = np.stack([np.ones_like(x), x], axis=1)
+    # Weighted least squares: a squared Gaussian residual of variance v has variance 2v²,
+    # so the squares on the dot (large v) are the noisy ones; plain least squares there
+    # understates the error (measured: a known gain 0.05 read as 0.058 ± 0.002). Weights
+    # from the line of the previous pass, twice; the covariance is scaled up by the
+    # weighted residuals' spread where it exceeds the Gaussian 2v² (quantised data).
     coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+    for _ in range(2):
+        v = np.maximum(X @ coef, 1e-3 * max(float(np.mean(y)), 1e-12))
+        w = 1.0 / (2.0 * v**2)
+        A = np.linalg.inv(X.T @ (w[:, None] * X))
+        coef = A @ (X.T @ (w * y))
     e = y - X @ coef
-    cov_coef = (e @ e) / max(len(y) - 2, 1) * np.linalg.inv(X.T @ X)
-    return float(coef[1]), float(np.sqrt(cov_coef[1, 1]))
+    spread = float(np.sum(w * e**2)) / max(len(y) - 2, 1)
+    return float(coef[1]), float(np.sqrt(A[1, 1] * max(spread, 1.0)))
 
 
 # ----------------------------------------------------------------------------- batches

@@ -295,9 +295,9 @@ MISFIT_RMS = 1.1
 # `fit.shot_gain`'s estimate, pooled over its dots, when that estimate is both significant
 # (> AUTO_GAIN_Z standard errors) and large enough to matter (the extra variance it puts
 # on the brightest dot pixels > AUTO_GAIN_VAR × σ²). Measured (10 px, one dot a capture):
-# on Table 1's 30 canonical captures (Gaussian σ = 2) |z| ≤ 1.7 and the extra variance
+# on Table 1's 30 canonical captures (Gaussian σ = 2) |z| ≤ 1.5 and the extra variance
 # −0.08…+0.11 σ²; on shot-noise captures of gain 0.01 / 0.02 / 0.05 (seeds 0–2) the
-# estimates 0.009–0.012 / 0.018–0.022 / 0.047–0.055, z 5.9–23.5, extra 0.36–2.0 σ².
+# estimates 0.009–0.012 / 0.018–0.022 / 0.047–0.055, z 4.9–14.3, extra 0.36–2.1 σ².
 AUTO_GAIN_Z = 4.0
 AUTO_GAIN_VAR = 0.2
 # The race's fits at the lowest degree stop after this many LM steps. On Table 1's 30

@@ -35,12 +35,14 @@ from jaxblur.fit import (
     initial_params,
     monocular,
     residuals,
+    shot_gain,
     solve,
     stack_problems,
 )
 from jaxblur.io import Capture, load_capture
 from jaxblur.metrics import path_error
 from jaxblur.pipeline import prepare_capture
+from jaxblur.render import mean_coverage
 
 SEED, BLUR, MOMENTS, N_TARGETS = 1, 6.0, 8, 2
 # Measured (seed 1, 2 CPU cores): path errors 0.022 and 0.012 mm (the arc; the best
@@ -237,6 +239,30 @@ def test_stall_threshold_is_a_keyword_of_solve(scene):
     np.testing.assert_array_equal(np.asarray(solve(replaced, **kw).D), np.asarray(loose.D))
     tight = solve(p, stall_chi2=1e-9, **kw)
     assert int(tight.steps) > int(default.steps) > 1
+
+
+def test_shot_gain_reads_the_noise_off_the_residuals(scene, fits):
+    """`shot_gain` on the fit's own residuals: no gain on the scene's Gaussian noise;
+    on a copy whose observation is the fitted model plus Gaussian noise of variance
+    4 + g·(m − b) (a known gain, so the estimator alone is tested), g back within 4
+    standard errors; nothing to tell it by where no pixel is weighted."""
+    _, problems, _, _, _ = scene
+    p, res = problems[0], fits[0]
+    g, se = shot_gain(p, res)
+    assert abs(g) < 4.0 * se < 0.02, (g, se)
+    rng = np.random.default_rng(1)
+    observed = []
+    for c in range(2):
+        crop = dataclasses.replace(p.crops[c], u0=0, v0=0)
+        cov = np.asarray(mean_coverage(crop, p.target, res.r_sub, res.D_sub))
+        b, a = np.asarray(res.photometry[c])
+        var = 4.0 + 0.05 * a * cov
+        observed.append(jnp.asarray(b + a * cov + np.sqrt(var) * rng.normal(size=cov.shape)))
+    noisy = dataclasses.replace(p, observed=tuple(observed))
+    g, se = shot_gain(noisy, res)
+    assert abs(g - 0.05) < 4.0 * se and se < 0.01, (g, se)
+    blind = dataclasses.replace(p, weight=tuple(jnp.zeros_like(w) for w in p.weight))
+    assert shot_gain(blind, res) == (0.0, float("inf"))
 
 
 def test_monocular_fit_finds_the_view_path(scene):
