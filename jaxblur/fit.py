@@ -941,16 +941,15 @@ def shot_gain(problem: FitProblem, result: FitResult) -> tuple[float, float]:
     The weighted least-squares line var(o − m) = v₀ + gain · (m − b) through the squared
     residuals of both crops' weighted pixels, m the model image of the fit `result` (its
     sub-sample path and photometry, whatever path model it kept), b each camera's fitted
-    background. Where
-    the signal-dependent part of the noise is shot noise, gain estimates the camera's gray
-    levels per electron (`prepare_problem(gain=)`); ≈ 0 where every pixel has the same
-    noise. `problem` is any problem on the same crops (the result's own, or its start's).
-    (0, inf) where no weighted pixel carries signal (nothing to tell the gain by).
+    background. Where the signal-dependent part of the noise is shot noise, gain
+    estimates the camera's gray levels per electron (`prepare_problem(gain=)`); ≈ 0 where
+    every pixel has the same noise. `problem` is any problem on the same crops (the
+    result's own, or its start's). (0, inf) where no weighted pixel carries signal
+    (nothing to tell the gain by).
     """
     xs, ys = [], []
     for c in range(2):
-        w = np.asarray(problem.weight[c])
-        keep = w > 0
+        keep = np.asarray(problem.weight[c]) > 0
         if not np.any(keep):
             continue
         crop = dataclasses.replace(problem.crops[c], u0=0, v0=0)
@@ -972,11 +971,11 @@ def shot_gain(problem: FitProblem, result: FitResult) -> tuple[float, float]:
     coef, *_ = np.linalg.lstsq(X, y, rcond=None)
     for _ in range(2):
         v = np.maximum(X @ coef, 1e-3 * max(float(np.mean(y)), 1e-12))
-        w = 1.0 / (2.0 * v**2)
-        A = np.linalg.inv(X.T @ (w[:, None] * X))
-        coef = A @ (X.T @ (w * y))
+        omega = 1.0 / (2.0 * v**2)
+        A = np.linalg.inv(X.T @ (omega[:, None] * X))
+        coef = A @ (X.T @ (omega * y))
     e = y - X @ coef
-    spread = float(np.sum(w * e**2)) / max(len(y) - 2, 1)
+    spread = float(np.sum(omega * e**2)) / max(len(y) - 2, 1)
     return float(coef[1]), float(np.sqrt(A[1, 1] * max(spread, 1.0)))
 
 
