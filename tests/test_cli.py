@@ -54,6 +54,19 @@ def test_fit_that_does_not_converge_is_not_passed_off(folder, tmp_path, capsys):
     assert [t["converged"] for t in res["targets"]] == [False, False]
 
 
+def test_batch_fit_matches_the_one_by_one_fit(folder, tmp_path):
+    """`jaxblur fit --batch` (every dot in one vmapped `fit_batch`, sharded over the
+    devices, a race's starts in threads) writes the paths of the dot-by-dot fit."""
+    paths = {}
+    for name, extra in (("each", []), ("batch", ["--batch"])):
+        out = tmp_path / name / "result.json"
+        assert cli.main(["fit", str(folder), "--out", str(out), "--quiet", *extra]) == 0
+        res = json.loads(out.read_text())
+        paths[name] = np.array([[m["D_mm"] for m in t["moments"]] for t in res["targets"]])
+    assert paths["batch"].shape == paths["each"].shape == (2, 8, 3)
+    assert np.max(np.abs(paths["batch"] - paths["each"])) < 1e-3
+
+
 def _drop_key(path, key: str) -> None:
     """Rewrite an OpenCV calibration file without `key`."""
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
