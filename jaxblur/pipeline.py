@@ -124,7 +124,9 @@ class PreparedCapture:
     All problems share one crop size, one substep count and one evaluation window, so they
     share one compiled fit and can be stacked for `fit_batch`. `problems` start from the
     streak-end path, `alternatives` from its constant-depth variant (`_view_start`);
-    `problem_for` builds a dot's problem from any other start on the same crops.
+    `problem_for` builds a dot's problem from any other start on the same crops, and
+    `with_gain` the same problems weighted by another noise model (`inits`: each dot's
+    streak-end path).
     """
 
     targets: list[Target]
@@ -138,6 +140,16 @@ class PreparedCapture:
     window: int | None = None
     ring: int | None = None
     gain: float | None = None
+    inits: list[tuple[np.ndarray, np.ndarray]] = dataclasses.field(default_factory=list)
+
+    def with_gain(self, gain: float | None) -> PreparedCapture:
+        """The same dots, detections and starts, their problems weighted with `gain`
+        (`fit.prepare_problem`)."""
+        prep = dataclasses.replace(self, gain=gain, problems=[], alternatives=[])
+        for k, (tg, (r0, D0)) in enumerate(zip(prep.targets, prep.inits, strict=True)):
+            prep.problems.append(prep.problem_for(k, r0, D0))
+            prep.alternatives.append(prep.problem_for(k, r0, _view_start(prep.capture, tg, D0, 0)))
+        return prep
 
     def problem_for(self, k: int, r0: np.ndarray, D0: np.ndarray) -> FitProblem:
         """Dot k's problem (same crops, substeps and window) from the start (r0, D0)."""
@@ -231,12 +243,9 @@ def prepare_capture(
         config=config,
         window=window,
         ring=ring,
-        gain=gain,
+        inits=inits,
     )
-    for k, (tg, (r0, D0)) in enumerate(zip(usable, inits, strict=True)):
-        prep.problems.append(prep.problem_for(k, r0, D0))
-        prep.alternatives.append(prep.problem_for(k, r0, _view_start(capture, tg, D0, 0)))
-    return prep
+    return prep.with_gain(gain)
 
 
 def _view_start(capture: Capture, tg: Target, D: np.ndarray, camera: int) -> np.ndarray:
@@ -514,8 +523,9 @@ def fit_capture(
         raise ValueError(f"`fit_capture(gain={gain!r})` must be a number ≥ 0, 'auto' or None")
     config = FitConfig() if config is None else config
     auto = gain == "auto"
-    kw = dict(moments=moments, batch=batch, progress=progress, starts=starts, workers=workers)
-    fitted, skipped, prep = _fit_all(capture, config, gain=None if auto else gain, **kw)
+    prep = prepare_capture(capture, config, moments=moments, gain=None if auto else gain)
+    kw = dict(batch=batch, progress=progress, starts=starts, workers=workers)
+    fitted = _fit_prepared(prep, config, **kw)
     if auto and fitted:
         g, se, extra = _pooled_gain(prep, fitted)
         if g > AUTO_GAIN_Z * se and extra > AUTO_GAIN_VAR:
@@ -526,7 +536,7 @@ def fit_capture(
                     file=sys.stderr,
                 )
             first = {f.id: f.seconds for f in fitted}
-            fitted, skipped, prep = _fit_all(capture, config, gain=g, **kw)
+            fitted = _fit_prepared(prep.with_gain(g), config, **kw)
             fitted = [dataclasses.replace(f, seconds=f.seconds + first[f.id]) for f in fitted]
     for f in fitted:
         r = f.result
@@ -545,26 +555,24 @@ def fit_capture(
                 "object in the crop); its D_sd is then optimistic",
                 stacklevel=2,
             )
-    return fitted, skipped
+    return fitted, prep.skipped
 
 
-def _fit_all(
-    capture: Capture,
+def _fit_prepared(
+    prep: PreparedCapture,
     config: FitConfig,
     *,
-    moments: int | None,
     batch: bool,
     progress: bool,
     starts: int,
     workers: int | None,
-    gain: float | None,
-) -> tuple[list[FittedTarget], list[dict], PreparedCapture]:
-    """`fit_capture`'s fits at one noise model, without its warnings."""
-    prep = prepare_capture(capture, config, moments=moments, gain=gain)
-    usable, windows, problems, skipped = prep.targets, prep.windows, prep.problems, prep.skipped
-    gain = float(gain) if gain else None
+) -> list[FittedTarget]:
+    """`fit_capture`'s fits of a prepared capture (at its noise model), without its
+    warnings."""
+    usable, windows, problems = prep.targets, prep.windows, prep.problems
+    gain = float(prep.gain) if prep.gain else None
     if not problems:
-        return [], skipped, prep
+        return []
     fitted = []
     if batch:
 
@@ -601,7 +609,7 @@ def _fit_all(
                 f"{'' if bool(res.converged) else ' NOT converged'}"
             )
         bar.close()
-    return fitted, skipped, prep
+    return fitted
 
 
 def _moments_list(t, r, D, D_sd=None):
