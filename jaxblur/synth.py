@@ -25,9 +25,10 @@ import math
 import os
 import shutil
 import uuid
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import cv2
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -374,6 +375,7 @@ def random_path(
     border_px: float = 48.0,
     gap_px: float = 12.0,
     max_tries: int = 1000,
+    draw_shape: Callable[[np.random.Generator], HelicalPath] | None = None,
 ) -> PathTruth:
     """A random helical path at ≈ 1 m whose image blur in the left camera is `blur_px`.
 
@@ -383,6 +385,11 @@ def random_path(
     left image (3–30 px typical). Positions are redrawn until the dot's whole image over
     the exposure lies ≥ `border_px` from the borders of both images and ≥ `gap_px` from
     the images of the paths in `avoid` (several dots per capture never overlap).
+
+    `draw_shape(rng)`, if given, draws the shape instead of the canonical helical arc: any
+    equinox module centred at 0 with `pose(t) -> (r, D)`, `scaled(s)` (displacements × s)
+    and `to_dict()`, e.g. a path family the canonical scenario does not draw
+    (experiments/robustness.py).
     """
     if not blur_px >= 0:
         raise ValueError(f"`random_path(blur_px={blur_px})` must be ≥ 0")
@@ -393,7 +400,7 @@ def random_path(
         (path_bbox(rig.left, a.path, radius_mm), path_bbox(rig.right, a.path, radius_mm))
         for a in avoid
     ]
-    shape = _random_shape(rng)
+    shape = (_random_shape if draw_shape is None else draw_shape)(rng)
     for _ in range(max_tries):
         centre = np.array(
             [
@@ -426,14 +433,18 @@ def random_paths(
     *,
     n_targets: int = 1,
     radius_mm: float = RADIUS_MM,
+    draw_shape: Callable[[np.random.Generator], HelicalPath] | None = None,
 ) -> tuple[PathTruth, ...]:
-    """`n_targets` non-overlapping random paths (`blur_px` one value, or one per target)."""
+    """`n_targets` non-overlapping random paths (`blur_px` one value, or one per target;
+    `draw_shape` as in `random_path`)."""
     blurs = [float(blur_px)] * n_targets if np.ndim(blur_px) == 0 else [float(b) for b in blur_px]
     if len(blurs) != n_targets:
         raise ValueError(f"`blur_px` has {len(blurs)} values for {n_targets} targets")
     out: list[PathTruth] = []
     for b in blurs:
-        out.append(random_path(rng, moments, b, rig, radius_mm=radius_mm, avoid=out))
+        out.append(
+            random_path(rng, moments, b, rig, radius_mm=radius_mm, avoid=out, draw_shape=draw_shape)
+        )
     return tuple(out)
 
 
@@ -576,13 +587,18 @@ def render_clean(
     contrast: float = 180.0,
     time_samples: int = 256,
     supersample: int = 8,
+    psf_sigma_px: float = 0.0,
 ) -> tuple[Float[np.ndarray, "H W"], Float[np.ndarray, "H W"]]:
     """Noise-free (left, right) float images, in the file's gray levels (see `render_capture`).
 
     Background everywhere, plus contrast × coverage in a crop around each dot's path
     (bounding box of its image + 4 px, rendered by `render_path_crop`). Dots add up, so
-    crops may overlap as long as the dots do not.
+    crops may overlap as long as the dots do not. `psf_sigma_px` > 0 blurs the dots'
+    light with a Gaussian of that σ (pixels) before it is added: the optics' blur, which
+    the fit's model does not have (the whole image is filtered, so no crop clips it).
     """
+    if not psf_sigma_px >= 0:
+        raise ValueError(f"`psf_sigma_px={psf_sigma_px}` must be ≥ 0")
     bg, con, _ = _levels(bits, polarity, background, contrast)
     size = rig.image_size or IMAGE_SIZE
     paths = [_as_path(p) for p in paths]
@@ -597,7 +613,7 @@ def render_clean(
     )
     out = []
     for cam, _ in images:
-        img = np.full((size[1], size[0]), bg, dtype=np.float64)
+        img = np.zeros((size[1], size[0]), dtype=np.float64)
         for p in paths:
             u0, v0, w, h = _crop_box(path_bbox(cam, p, radius_mm), size, shape)
             cov = render_path_crop(
@@ -612,7 +628,10 @@ def render_clean(
                 supersample=supersample,
             )
             img[v0 : v0 + h, u0 : u0 + w] += con * np.asarray(cov)
-        out.append(img)
+        if psf_sigma_px > 0:
+            k = 2 * math.ceil(4.0 * psf_sigma_px) + 1
+            img = cv2.GaussianBlur(img, (k, k), psf_sigma_px, borderType=cv2.BORDER_REFLECT)
+        out.append(bg + img)
     return out[0], out[1]
 
 
@@ -660,6 +679,7 @@ def render_capture(
     gain: float = 0.02,
     time_samples: int = 256,
     supersample: int = 8,
+    psf_sigma_px: float = 0.0,
 ) -> tuple[UInt[np.ndarray, "H W"], UInt[np.ndarray, "H W"]]:
     """The (left, right) images of the dots on `paths`, quantised: uint8 or uint16 (H, W).
 
@@ -667,8 +687,9 @@ def render_capture(
     by default) on `background`; polarity "dark" swaps the levels (dots of 20 on 200). For
     bits=16 every level and the noise are scaled by 257. The images are rendered at high
     fidelity (`render_path_crop`: hard edge, supersample² samples per pixel, `time_samples`
-    times on the continuous path), then `add_noise` with a generator seeded by `seed`
-    (independent noise in the two images).
+    times on the continuous path), optionally blurred by the optics (`psf_sigma_px`, see
+    `render_clean`), then `add_noise` with a generator seeded by `seed` (independent
+    noise in the two images).
     """
     left, right = render_clean(
         rig,
@@ -680,6 +701,7 @@ def render_capture(
         contrast=contrast,
         time_samples=time_samples,
         supersample=supersample,
+        psf_sigma_px=psf_sigma_px,
     )
     rng = np.random.default_rng([_NOISE_STREAM, int(seed)])
     kw = dict(bits=bits, noise_sigma=noise_sigma, shot_noise=shot_noise, gain=gain)
@@ -737,6 +759,8 @@ def synthesize(
     rig: StereoRig | None = None,
     time_samples: int = 256,
     supersample: int = 8,
+    psf_sigma_px: float = 0.0,
+    draw_shape: Callable[[np.random.Generator], HelicalPath] | None = None,
 ) -> dict:
     """Write a canonical synthetic capture folder with its truth; return the truth dict.
 
@@ -750,7 +774,10 @@ def synthesize(
                       "moments": [{"t": t_i, "D_mm": [x, y, z], "r_rad": [rx, ry, rz]}, ...],
                       "path": {helix parameters of `HelicalPath`}}, ...]}
 
-    The rig is `canonical_rig(seed)` (intrinsics jittered by ±1 %) unless given. The folder
+    The rig is `canonical_rig(seed)` (intrinsics jittered by ±1 %) unless given;
+    `psf_sigma_px` blurs the dots by the optics (`render_clean`) and `draw_shape` replaces
+    the canonical helical arcs (`random_path`), both to test the fit off the canonical
+    scenario. The folder
     is built in a temporary sibling and moved into place (see `_place`), so no reader ever
     sees a half-written capture or a truth.json that belongs to other images.
     """
@@ -764,7 +791,9 @@ def synthesize(
     if rig.image_size is None:
         rig = StereoRig(rig.left, rig.right, IMAGE_SIZE)
     rng = np.random.default_rng([_SCENE_STREAM, int(seed)])
-    truths = random_paths(rng, moments, blur_px, rig, n_targets=n_targets, radius_mm=radius_mm)
+    truths = random_paths(
+        rng, moments, blur_px, rig, n_targets=n_targets, radius_mm=radius_mm, draw_shape=draw_shape
+    )
     left, right = render_capture(
         rig,
         truths,
@@ -779,6 +808,7 @@ def synthesize(
         gain=gain,
         time_samples=time_samples,
         supersample=supersample,
+        psf_sigma_px=psf_sigma_px,
     )
     bg, con, scale = _levels(bits, polarity, background, contrast)
 
@@ -824,6 +854,7 @@ def synthesize(
         "dot": float(bg + con),
         "time_samples": int(time_samples),
         "supersample": int(supersample),
+        "psf_sigma_px": float(psf_sigma_px),
         "targets": targets,
     }
 
@@ -861,6 +892,12 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--noise", type=float, default=2.0, help="read noise σ in 8-bit gray levels (default 2)"
     )
+    parser.add_argument(
+        "--psf",
+        type=float,
+        default=0.0,
+        help="σ (px) of a Gaussian optical blur of the dots (default 0: none)",
+    )
     parser.add_argument("--hints", action="store_true", help="write per-dot hints in capture.json")
     parser.set_defaults(func=_run)
 
@@ -876,6 +913,7 @@ def _run(args: argparse.Namespace) -> int:
         polarity=args.polarity,
         noise_sigma=args.noise,
         hints=args.hints,
+        psf_sigma_px=args.psf,
     )
     blurs = ", ".join(f"{t['blur_px']:.1f}" for t in truth["targets"])
     print(f"wrote {args.out}/ ({', '.join(_CAPTURE_FILES)})")
