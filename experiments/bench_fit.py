@@ -58,7 +58,9 @@ from jaxblur.pipeline import _multistart, default_workers, prepare_capture
 from jaxblur.rotation import euler_to_matrix
 from jaxblur.synth import synthesize
 
-FIXED = FitConfig(degree=3)  # one path model, one LM solve: the same problem for all methods
+# One path model, one LM solve, the lens held sharp (no PSF stage): the same problem for
+# all methods.
+FIXED = FitConfig(degree=3, psf="none")
 _SCALE_R = 0.1  # rad per scaled unit, as in jaxblur.fit
 
 
@@ -178,7 +180,9 @@ class NumpyModel:
         K, Kr = self.K, self.Kr
         cD = z[: 3 * K].reshape(K, 3) * self.scale_D
         cr = z[3 * K : 3 * K + 2 * Kr].reshape(Kr, 2) * _SCALE_R
-        ph = z[3 * K + 2 * Kr :].reshape(2, 2) * self.sigma[:, None] * np.array([1.0, 10.0])
+        # Background, contrast and the PSF variance, which the fixed problem holds at 0
+        # (FIXED's psf="none"): the port has no PSF and never reads it.
+        ph = z[3 * K + 2 * Kr :].reshape(2, 3) * self.sigma[:, None] * np.array([1.0, 10.0, 0.0])
         BD, Br, rz = (self.BDs, self.Brs, self.rzs) if sub else (self.BD, self.Br, self.rz)
         return np.concatenate([Br @ cr, rz[:, None]], axis=1), BD @ cD, ph
 

@@ -1,12 +1,13 @@
 """Fitting the SMP model to the observed blurred crops of both cameras.
 
 The least-squares problem: for each camera c and pixel p of its crop,
-    e_cp = w_cp · (I_cp − b_c − a_c · Cov_cp(r, D)),
+    e_cp = w_cp · (I_cp − b_c − a_c · (K(v_c) ⊛ Cov)_cp(r, D)),
 where Cov is the mean coverage of eq. 19 (rendered by `render.mean_coverage` over the
 exposure's sub-samples, at which `path.PathModel.sub_poses` evaluates the path itself),
 (r, D) the per-moment poses produced by a `path.PathModel` from its coefficients
 (polynomial by default, or the elliptic arc), (b_c, a_c) per-camera background and contrast
-(nuisance parameters), and w_cp = 1/σ_c (0 for saturated or masked pixels), σ_c the read
+and K(v_c) the optics' point spread function of variance v_c px² (`render.psf_kernel`;
+nuisance parameters), and w_cp = 1/σ_c (0 for saturated or masked pixels), σ_c the read
 noise estimated from the crop's border. The "free" path adds a smoothness prior on second
 differences of the moments.
 
@@ -44,6 +45,7 @@ from jaxtyping import Array, Bool, Float, Int
 from .camera import StereoRig
 from .path import ARC_ROWS, PathModel, make_path_model
 from .render import (
+    PSF_RADIUS,
     Crop,
     DotTarget,
     _all_zero,
@@ -52,6 +54,7 @@ from .render import (
     make_crop,
     mean_coverage,
     mean_coverage_jacobian,
+    psf_blur,
     ring_for,
     substeps_for,
     window_for,
@@ -108,6 +111,15 @@ class FitConfig(eqx.Module):
         residuals; optimistix's LM also stops when an accepted step lowers χ² by less
         than 0.01 (`_StallingLM`).
     max_steps: LM's step limit; a fit that reaches it is reported as not converged.
+    psf: each camera's point spread function, the variance (px²) of the optics' blur on
+        top of the pixel's box (`render.psf_kernel`, `FitResult.photometry[:, 2]`). The
+        search (starts, degrees, arc) holds it at 0; the kept fit is then fitted once
+        more with both variances free, and that fit is kept if its AIC is lower ("auto",
+        the default), always ("fit"), or never: "none" (a lens known to be sharp). A
+        Gaussian blur of σ = 0.7 px that the model lacked biased the paths by 0.1–1 mm
+        (experiments/robustness.py, "psf0.7"); free during the search too, the variance
+        opened valleys that LM followed from straight starts (a 30 px dot to 6.7 mm, its
+        PSF at 2.3 px²).
     """
 
     path: str = eqx.field(static=True, default="poly")
@@ -123,6 +135,7 @@ class FitConfig(eqx.Module):
     rtol: float = eqx.field(static=True, default=1e-5)
     atol: float = eqx.field(static=True, default=1e-5)
     max_steps: int = eqx.field(static=True, default=100)
+    psf: Literal["auto", "fit", "none"] = eqx.field(static=True, default="auto")
 
     @property
     def max_degree(self) -> int:
@@ -147,6 +160,8 @@ class FitConfig(eqx.Module):
             )
         if self.max_steps < 1:
             raise ValueError(f"`FitConfig(max_steps={self.max_steps})` must be ≥ 1")
+        if self.psf not in ("auto", "fit", "none"):
+            raise ValueError(f"`FitConfig(psf={self.psf!r})` must be 'auto', 'fit' or 'none'")
 
 
 # LM also stops when an accepted step lowers χ² by less than this (see `_StallingLM`).
@@ -164,7 +179,7 @@ class FitProblem(eqx.Module):
     path: PathModel
     cD0: Float[Array, "K 3"]
     cr0: Float[Array, "Kr 2"]
-    phot0: Float[Array, "2 2"]
+    phot0: Float[Array, "2 3"]  # per camera: background, contrast, PSF variance (px²)
     scale_D: Float[Array, ""]
     r0: Float[Array, "N 3"]
     D0: Float[Array, "N 3"]
@@ -196,7 +211,7 @@ class FitResult(eqx.Module):
     D_cov: Float[Array, "N 3 3"]
     D_sd: Float[Array, "N 3"]
     crlb_mm: Float[Array, ""]
-    photometry: Float[Array, "2 2"]
+    photometry: Float[Array, "2 3"]  # per camera: background, contrast, PSF variance (px²)
     # The whitened residuals' RMS × the background σ: the gray-level RMS where every pixel
     # has the background's noise (≈ noise_sigma when the noise model holds).
     residual_rms: Float[Array, ""]
@@ -268,6 +283,7 @@ def prepare_problem(
     window: int | None = None,
     ring: int | None = None,
     gain: float | None = None,
+    psf_search: bool = False,
 ) -> tuple[FitProblem, int]:
     """Build a `FitProblem` from full images, crop windows (u0, v0, w, h) and an initial path.
 
@@ -275,7 +291,9 @@ def prepare_problem(
     None sizes it from the initial path with `render.window_for`; `ring` likewise the
     pixels per sub-sample its pose Jacobian is evaluated at (`render.Crop.ring`,
     `render.ring_for`). Problems that are to be batched, or to share one compilation,
-    need the same window and ring: pass common ones.
+    need the same window and ring: pass common ones. `psf_search` frees each camera's
+    PSF variance for the whole fit (except its `monocular` starts) instead of for the
+    kept fit alone (`FitConfig.psf`; the pins are data: no new compilation).
 
     Each pixel is weighted by 1/σ, σ the noise of the crop's background
     (`estimate_noise`). With the camera's `gain` (gray levels of the file per electron,
@@ -348,7 +366,7 @@ def prepare_problem(
         a0 = flux / area if area > 1.0 else sign * 100.0
         if np.sign(a0) != sign:
             a0 = sign * abs(a0)
-        phot0.append([b0, a0])
+        phot0.append([b0, a0, 0.0])  # the PSF from a sharp lens
     # Position scale: one pixel at the dot's depth in the left camera.
     z = float(np.mean(np.asarray(rig.left.depth(jnp.asarray(D0)))))
     scale_D = z / float(rig.left.fx)
@@ -366,7 +384,10 @@ def prepare_problem(
         r0=jnp.asarray(r_init),
         D0=jnp.asarray(D_init),
         smooth_weight=jnp.asarray(1.0 / config.smoothness_mm if config.path == "free" else 0.0),
-        pin=_layout_pins(path, cD0.shape[0], cr0.shape[0]),
+        pin=_psf_pins(
+            _layout_pins(path, cD0.shape[0], cr0.shape[0]),
+            free=psf_search and config.psf != "none",
+        ),
         depth_axis=jnp.asarray(rig.left.R)[2],
         depth_origin=jnp.asarray(rig.left.center),
         depth_ref=jnp.asarray(z),
@@ -403,6 +424,9 @@ def monocular(
         depth_origin=origin,
         depth_ref=jnp.mean((problem.D0 - origin) @ axis),
         depth_weight=jnp.asarray(1.0 / depth_sd_mm),
+        # One view's PSF trades off against its path's length (a short streak or a
+        # blurred blob): held sharp, the start is the path's shape alone.
+        pin=_psf_pins(problem.pin, free=False),
     )
 
 
@@ -421,12 +445,24 @@ ARC_AIC_MARGIN = 10.0
 _PIN = 1e4  # whitened residual per scaled unit: holds a pinned coefficient to ~1e-4 px
 
 
+# Photometry per camera: background and contrast (scaled by the crop's σ and 10 σ), and
+# the PSF's variance in px² (scaled by 0.1 px²: 0.01 px² moves a 12 px dot's edge pixels
+# by about σ/10, like the other parameters' units).
+_N_PHOT = 3
+_SCALE_PSF = 0.1
+
+
+def _phot_scale(problem: FitProblem):
+    s = problem.sigma[:, None]
+    return jnp.concatenate([s, 10.0 * s, jnp.full_like(s, _SCALE_PSF)], axis=1)
+
+
 def _unpack(z, problem: FitProblem):
     K = problem.cD0.shape[0]
     Kr = problem.cr0.shape[0]
     cD = z[: 3 * K].reshape(K, 3) * problem.scale_D
     cr = z[3 * K : 3 * K + 2 * Kr].reshape(Kr, 2) * _SCALE_R
-    ph = z[3 * K + 2 * Kr :].reshape(2, 2) * problem.sigma[:, None] * jnp.array([1.0, 10.0])
+    ph = z[3 * K + 2 * Kr :].reshape(2, _N_PHOT) * _phot_scale(problem)
     return cD, cr, ph
 
 
@@ -435,7 +471,7 @@ def _pack(cD, cr, ph, problem: FitProblem):
         [
             (cD / problem.scale_D).ravel(),
             (cr / _SCALE_R).ravel(),
-            (ph / (problem.sigma[:, None] * jnp.array([1.0, 10.0]))).ravel(),
+            (ph / _phot_scale(problem)).ravel(),
         ]
     )
 
@@ -445,7 +481,7 @@ def _camera_model(z, problem: FitProblem, c: int, jacobian: str):
     cD, cr, ph = _unpack(z, problem)
     r_sub, D_sub = problem.path.sub_poses(cD, cr)
     cov = mean_coverage(problem.crops[c], problem.target, r_sub, D_sub, jacobian=jacobian)
-    return ph[c, 0] + ph[c, 1] * cov
+    return ph[c, 0] + ph[c, 1] * psf_blur(cov, ph[c, 2], PSF_RADIUS)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
@@ -479,8 +515,19 @@ def _camera_image_jvp(c, primals, tangents):
         cov, Jcov = mean_coverage_jacobian(
             problem.crops[c], problem.target, pose[:, :3], pose[:, 3:], dpose
         )
-        out = ph[0] + ph[1] * cov
-        J = dph[0] + dph[1] * cov[..., None] + ph[1] * Jcov
+        # The PSF is linear: it blurs the coverage's Jacobian column by column; its own
+        # column is the blur's derivative in the variance (a polynomial, `psf_kernel`).
+        blurred, dblurred = jax.jvp(
+            lambda v: psf_blur(cov, v, PSF_RADIUS), (ph[2],), (jnp.ones_like(ph[2]),)
+        )
+        Jblur = jax.vmap(lambda a: psf_blur(a, ph[2], PSF_RADIUS), in_axes=-1, out_axes=-1)(Jcov)
+        out = ph[0] + ph[1] * blurred
+        J = (
+            dph[0]
+            + dph[1] * blurred[..., None]
+            + ph[1] * Jblur
+            + ph[1] * dblurred[..., None] * dph[2]
+        )
         tangent = J @ dz
     if not _all_zero(dproblem):
         # Derivatives with respect to the problem's data (the crops' rays in the
@@ -731,12 +778,42 @@ _bound_batch = eqx.filter_jit(jax.vmap(_bound))
 
 def _layout_pins(path: PathModel, K: int, Kr: int) -> Array:
     """The pins a path model's parameter layout needs: for the arc, the coefficient
-    entries it does not use (`path.PathModel`); none for the other models."""
+    entries it does not use (`path.PathModel`); none for the other models; and the PSF
+    variances, held at 0 until `_psf_stage` frees them (or `prepare_problem(psf_search=)`)."""
     pin = np.zeros((K, 3))
     if path.kind == "arc":
         pin[ARC_ROWS - 1, 1:] = _PIN
         pin[ARC_ROWS:] = _PIN
-    return jnp.asarray(np.concatenate([pin.ravel(), np.zeros(2 * Kr + 4)]))
+    phot = np.zeros((2, _N_PHOT))
+    phot[:, 2] = _PIN
+    return jnp.asarray(np.concatenate([pin.ravel(), np.zeros(2 * Kr), phot.ravel()]))
+
+
+def _psf_pins(pin: Array, free: bool) -> Array:
+    """`pin` with both cameras' PSF variances free or held (batched or not): entry 2 of
+    each camera's photometry, the last 2 × 3 parameters."""
+    idx = pin.shape[-1] - 2 * _N_PHOT + 2 + _N_PHOT * np.arange(2)
+    return pin.at[..., idx].set(0.0 if free else _PIN)
+
+
+def _psf_stage(run, problem: FitProblem, result: FitResult, config: FitConfig, always: bool):
+    """`result` (a fit of `problem`) once more with both cameras' PSF variances free,
+    warm-started: kept `always` (`FitConfig.psf` "fit") or where its AIC is lower (batched
+    or not).
+    Returns (the problem with the kept fit's pins, for its bound; the kept fit; the PSF
+    fit's steps)."""
+    free = dataclasses.replace(_warm(problem, result), pin=_psf_pins(problem.pin, free=True))
+    res = run(free, config)
+    better = jnp.ones(res.aic.shape, bool) if always else res.aic < result.aic
+    keep = jnp.isfinite(res.aic) & better
+    pin = jnp.where(keep[..., None], free.pin, problem.pin)
+    return dataclasses.replace(problem, pin=pin), _where(keep, res, result), res.steps
+
+
+def _with_phot_pins(pin: Array, problem: FitProblem) -> Array:
+    """`pin` with the photometry's pins (the PSF held or not) kept from `problem`'s."""
+    n = 2 * _N_PHOT
+    return pin.at[..., -n:].set(problem.pin[..., -n:])
 
 
 def _as_arc(problem: FitProblem, result: FitResult) -> FitProblem:
@@ -751,14 +828,14 @@ def _as_arc(problem: FitProblem, result: FitResult) -> FitProblem:
 
     f = jax.vmap(one) if result.params.ndim > 1 else one
     cD, cr, ph = f(problem, arc, result.params)
-    pin = _layout_pins(arc, cD.shape[-2], cr.shape[-2])
+    pin = jnp.broadcast_to(_layout_pins(arc, cD.shape[-2], cr.shape[-2]), problem.pin.shape)
     return dataclasses.replace(
         problem,
         path=arc,
         cD0=cD,
         cr0=cr,
         phot0=ph,
-        pin=jnp.broadcast_to(pin, problem.pin.shape),
+        pin=_with_phot_pins(pin, problem),
     )
 
 
@@ -767,10 +844,12 @@ def _pin_vector(problem: FitProblem, degree) -> Array:
     batch member (a batched result's `degree`); batched or not."""
     K = problem.cD0.shape[-2]
     Kr = problem.cr0.shape[-2]
-    # Tilt and photometry entries get order −1: never pinned.
-    orders = np.concatenate([np.repeat(np.arange(K), 3), np.full(2 * Kr + 4, -1)])
+    # Tilt and photometry entries get order −1: never pinned by the degree (the PSF's
+    # pins, if held, are kept).
+    orders = np.concatenate([np.repeat(np.arange(K), 3), np.full(2 * Kr + 2 * _N_PHOT, -1)])
     pin = jnp.where(orders > jnp.asarray(degree)[..., None], _PIN, 0.0)
-    return jnp.broadcast_to(pin.astype(problem.pin.dtype), problem.pin.shape)
+    pin = jnp.broadcast_to(pin.astype(problem.pin.dtype), problem.pin.shape)
+    return _with_phot_pins(pin, problem)
 
 
 def _where(mask, new, old):
@@ -816,6 +895,8 @@ def _staged(
     A stage that a higher degree continues stops at the looser
     `_STAGE_STALL`; if the degree kept is such a stage, it is finished at the problem's
     own `stall_chi2` from where it stopped (the polish) before the arc and the bound.
+    With `uncertainty`, the model kept is fitted once more with the PSF free
+    (`_psf_stage`, `FitConfig.psf`) before the bound.
     Stopping early: on Table 1's 29 captures × 4 starts, a degree that did not improve on
     the last never led to a better AIC at the next, and skipping it saves the longest
     stages (degree 6 often runs to `max_steps` when degree 4 already fits).
@@ -826,8 +907,16 @@ def _staged(
     if stall_chi2 is not None:
         stall = jnp.full_like(problem.stall_chi2, float(stall_chi2))
         problem = dataclasses.replace(problem, stall_chi2=stall)
+    # The PSF stage (`FitConfig.psf`) is for the kept fit: the one whose bound is wanted.
+    # `psf` is read here only, not by the compiled fit: one compilation serves every mode.
+    psf = uncertainty and config.psf != "none"
+    keep_psf = config.psf == "fit"
+    config = dataclasses.replace(config, psf="auto")
     if config.path != "poly" or config.degree != "auto":
         res = run(problem, config)
+        if psf:
+            problem, best, steps = _psf_stage(run, problem, res, config, keep_psf)
+            res = dataclasses.replace(best, steps=res.steps + steps)
         return bound(problem, res) if uncertainty else res
     degrees = sorted(set(config.degrees if degrees is None else degrees))
     total_steps = 0 if best is None else best.steps
@@ -870,12 +959,23 @@ def _staged(
         res = run(arc_problem, config)
         total_steps = total_steps + res.steps
         keep = res.aic < best.aic + ARC_AIC_MARGIN
+        if psf:  # on the model kept (on both, in a mixed batch)
+            if bool(jnp.any(keep)):
+                arc_problem, res, steps = _psf_stage(run, arc_problem, res, config, keep_psf)
+                total_steps = total_steps + jnp.where(keep, steps, 0)
+            if not bool(jnp.all(keep)):
+                poly, best, steps = _psf_stage(run, poly, best, config, keep_psf)
+                total_steps = total_steps + jnp.where(keep, 0, steps)
         if uncertainty:  # each kept fit's bound on its own model (both, in a mixed batch)
             res = bound(arc_problem, res) if bool(jnp.any(keep)) else res
             best = bound(poly, best) if not bool(jnp.all(keep)) else best
         best = _where(keep, res, best)
-    elif uncertainty:
-        best = bound(poly, best)
+    else:
+        if psf:
+            poly, best, steps = _psf_stage(run, poly, best, config, keep_psf)
+            total_steps = total_steps + steps
+        if uncertainty:
+            best = bound(poly, best)
     return dataclasses.replace(best, steps=total_steps)
 
 
@@ -953,9 +1053,9 @@ def shot_gain(problem: FitProblem, result: FitResult) -> tuple[float, float]:
         if not np.any(keep):
             continue
         crop = dataclasses.replace(problem.crops[c], u0=0, v0=0)
-        cov = np.asarray(_coverage_jit(crop, problem.target, result.r_sub, result.D_sub))
-        b, a = np.asarray(result.photometry[c], dtype=float)
-        m = b + a * cov
+        cov = _coverage_jit(crop, problem.target, result.r_sub, result.D_sub)
+        b, a, v = np.asarray(result.photometry[c], dtype=float)
+        m = b + a * np.asarray(psf_blur(cov, v, PSF_RADIUS))
         xs.append((m - b)[keep])
         ys.append((np.asarray(problem.observed[c]) - m)[keep] ** 2)
     x = np.concatenate(xs) if xs else np.zeros(0)

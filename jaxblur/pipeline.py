@@ -125,8 +125,8 @@ class PreparedCapture:
     share one compiled fit and can be stacked for `fit_batch`. `problems` start from the
     streak-end path, `alternatives` from its constant-depth variant (`_view_start`);
     `problem_for` builds a dot's problem from any other start on the same crops, and
-    `with_gain` the same problems weighted by another noise model (`inits`: each dot's
-    streak-end path).
+    `rebuilt` the same problems with another noise model or PSF search (`inits`: each
+    dot's streak-end path).
     """
 
     targets: list[Target]
@@ -141,11 +141,12 @@ class PreparedCapture:
     ring: int | None = None
     gain: float | None = None
     inits: list[tuple[np.ndarray, np.ndarray]] = dataclasses.field(default_factory=list)
+    psf_search: bool = False
 
-    def with_gain(self, gain: float | None) -> PreparedCapture:
-        """The same dots, detections and starts, their problems weighted with `gain`
-        (`fit.prepare_problem`)."""
-        prep = dataclasses.replace(self, gain=gain, problems=[], alternatives=[])
+    def rebuilt(self, **changes) -> PreparedCapture:
+        """The same dots, detections and starts, their problems built again with
+        `changes` to `gain` and `psf_search` (`fit.prepare_problem`)."""
+        prep = dataclasses.replace(self, **changes, problems=[], alternatives=[])
         for k, (tg, (r0, D0)) in enumerate(zip(prep.targets, prep.inits, strict=True)):
             prep.problems.append(prep.problem_for(k, r0, D0))
             prep.alternatives.append(prep.problem_for(k, r0, _view_start(prep.capture, tg, D0, 0)))
@@ -167,6 +168,7 @@ class PreparedCapture:
             window=self.window,
             ring=self.ring,
             gain=self.gain,
+            psf_search=self.psf_search,
         )[0]
 
 
@@ -245,7 +247,7 @@ def prepare_capture(
         ring=ring,
         inits=inits,
     )
-    return prep.with_gain(gain)
+    return prep.rebuilt(gain=gain)
 
 
 def _view_start(capture: Capture, tg: Target, D: np.ndarray, camera: int) -> np.ndarray:
@@ -309,6 +311,15 @@ MISFIT_RMS = 1.1
 # estimates 0.009–0.012 / 0.018–0.022 / 0.047–0.055, z 4.9–14.3, extra 0.36–2.1 σ².
 AUTO_GAIN_Z = 4.0
 AUTO_GAIN_VAR = 0.2
+# A capture whose dots' fitted PSF (the median over converged dots of the larger of the
+# two cameras' variances, `FitConfig.psf`) exceeds this (px²; a Gaussian σ of 0.32 px) is
+# fitted again with the PSF free during the whole search (`fit.prepare_problem(
+# psf_search=)`), and each dot keeps the fit with the lower AIC. The search holds the PSF
+# sharp, as a free PSF from a straight start can trade for the path (a 3 px dot of Table
+# 1 went to 0.64 mm against 0.14 held); but a search that lacks a real blur picks the
+# wrong model and basin (σ = 0.7 px: 0.62 mm against 0.06 with the PSF free). Table 1's
+# captures fit |v| ≤ 0.03 px².
+PSF_SEARCH_VAR = 0.1
 # The race's fits at the lowest degree stop after this many LM steps. On Table 1's 30
 # captures the winning start's race fit took 4–11 steps; the four losers that took more
 # than 20 (34, 52, 87 and 92 steps: a start in the wrong basin grinding on, most of such a
@@ -486,6 +497,13 @@ def _pooled_gain(prep: PreparedCapture, fitted: list[FittedTarget]) -> tuple[flo
     return g, float(1.0 / np.sqrt(np.sum(w))), g * contrast / var
 
 
+def _pooled_psf(fitted: list[FittedTarget]) -> float:
+    """The median over converged dots of the larger of each dot's two PSF variances
+    (px²); 0 without a converged dot."""
+    v = [float(np.max(np.asarray(f.result.photometry)[:, 2])) for f in fitted if f.result.converged]
+    return float(np.median(v)) if v else 0.0
+
+
 def fit_capture(
     capture: Capture,
     config: FitConfig | None = None,
@@ -514,6 +532,11 @@ def fit_capture(
     dots) and, where it is significant and matters (`AUTO_GAIN_Z`, `AUTO_GAIN_VAR`), fit
     again with it (each dot's `seconds` then count both fits). None or 0: the background's
     σ for every pixel. `FittedTarget.gain` says which gain a dot's fit used.
+
+    The optics' blur (`FitConfig.psf`): the search holds each camera's PSF sharp and the
+    kept fit frees it; where the dots turn out blurred (`PSF_SEARCH_VAR`), the capture is
+    fitted again with the PSF free throughout and each dot keeps the fit with the lower
+    AIC (its `seconds` count both).
     """
     if starts not in STARTS:
         raise ValueError(f"`fit_capture(starts={starts!r})` must be one of {STARTS}")
@@ -536,8 +559,24 @@ def fit_capture(
                     file=sys.stderr,
                 )
             first = {f.id: f.seconds for f in fitted}
-            fitted = _fit_prepared(prep.with_gain(g), config, **kw)
+            prep = prep.rebuilt(gain=g)
+            fitted = _fit_prepared(prep, config, **kw)
             fitted = [dataclasses.replace(f, seconds=f.seconds + first[f.id]) for f in fitted]
+    v = _pooled_psf(fitted) if config.psf != "none" else 0.0
+    if v > PSF_SEARCH_VAR:
+        if progress:
+            print(
+                f"the dots are blurred by the optics (PSF variance {v:.3g} px², a Gaussian "
+                f"σ of {np.sqrt(v):.2f} px); fitting again with the PSF free in the search",
+                file=sys.stderr,
+            )
+        again = _fit_prepared(prep.rebuilt(psf_search=True), config, **kw)
+        fitted = [
+            dataclasses.replace(
+                b if b.result.aic < a.result.aic else a, seconds=a.seconds + b.seconds
+            )
+            for a, b in zip(fitted, again, strict=True)
+        ]
     for f in fitted:
         r = f.result
         if not bool(r.converged):
@@ -644,6 +683,8 @@ def result_dict(capture: Capture, fitted: list[FittedTarget], skipped: list[dict
                 "residual_rms": float(res.residual_rms),
                 "noise_sigma": float(res.noise_sigma),
                 "noise_gain": f.gain,
+                # Each camera's fitted PSF variance (px², σ² of a Gaussian; 0: held sharp).
+                "psf_var_px2": np.asarray(res.photometry)[:, 2].tolist(),
                 "crlb_mm": float(res.crlb_mm),
                 "seconds": float(f.seconds),
                 "flags": list(f.target.flags),
@@ -663,7 +704,7 @@ def result_dict(capture: Capture, fitted: list[FittedTarget], skipped: list[dict
 
 # ----------------------------------------------------------------------------- CLI
 def _config_from_args(args) -> FitConfig:
-    return FitConfig(path=args.path, solver=args.solver, max_steps=args.max_steps)
+    return FitConfig(path=args.path, solver=args.solver, max_steps=args.max_steps, psf=args.psf)
 
 
 def _fit_from_args(capture: Capture, args) -> tuple[list[FittedTarget], list[dict]]:
@@ -709,6 +750,13 @@ def _add_common(p: argparse.ArgumentParser):
     )
     p.add_argument("--solver", default="optimistix", choices=["optimistix", "jaxopt"])
     p.add_argument("--max-steps", type=int, default=100, help="LM step limit")
+    p.add_argument(
+        "--psf",
+        default="auto",
+        choices=["auto", "fit", "none"],
+        help="the optics' blur (PSF variance per camera): auto (default: fitted where the "
+        "AIC says it is there), fit (always), none (a lens known sharp)",
+    )
     p.add_argument("--batch", action="store_true", help="fit all dots at once (vmapped, sharded)")
     p.add_argument(
         "--starts",

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .render import (
+    PSF_RADIUS,
     DotTarget,
     Photometry,
     blurred_image,
@@ -155,9 +156,10 @@ def fit_images(
     fed the same sub-sample poses so that only the model differs, not the time sampling).
     path: "fitted" (the fit's own sub-sample poses, `FitResult.r_sub`, `D_sub`: its path
     at the sub-times) or "initial" (r0, D0, interpolated between moments as
-    `render.render_smp` does). Photometry is the fitted [background, contrast] of each
-    camera in both cases. substeps: default as the fit picks them (≤ 0.5 px of motion
-    between sub-samples); given, the fitted moments are interpolated too.
+    `render.render_smp` does). Photometry is the fitted [background, contrast, PSF
+    variance] of each camera in both cases. substeps: default as the fit picks them
+    (≤ 0.5 px of motion between sub-samples); given, the fitted moments are interpolated
+    too.
     """
     if model not in ("smp", "pmp"):
         raise ValueError(f"`model={model!r}` must be 'smp' or 'pmp'")
@@ -178,11 +180,11 @@ def fit_images(
     for c, (cam, img) in enumerate(zip(capture.rig.cameras, images, strict=True)):
         u0, v0, w, h = fitted.windows[c]
         crop = make_crop(cam, u0, v0, w, h)
-        ph = Photometry(phot[c, 0], phot[c, 1])
+        ph = Photometry(*phot[c])  # background, contrast, PSF variance
         if model == "smp":
-            m = blurred_image(crop, target, ph, r_sub, D_sub)
+            m = blurred_image(crop, target, ph, r_sub, D_sub, psf_radius=PSF_RADIUS)
         else:
-            m = pmp_image(crop, cam, target, ph, r_sub, D_sub)
+            m = pmp_image(crop, cam, target, ph, r_sub, D_sub, psf_radius=PSF_RADIUS)
         obs.append(np.asarray(img[v0 : v0 + h, u0 : u0 + w], dtype=float))
         mod.append(np.asarray(m, dtype=float))
     return FitImages(tuple(obs), tuple(mod), tuple(tuple(map(int, w)) for w in fitted.windows))

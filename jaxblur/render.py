@@ -63,6 +63,9 @@ from .rotation import euler_to_matrix
 __all__ = [
     "DotTarget",
     "Photometry",
+    "PSF_RADIUS",
+    "psf_kernel",
+    "psf_blur",
     "Crop",
     "make_crop",
     "window_for",
@@ -113,32 +116,58 @@ class DotTarget(eqx.Module):
 class Photometry(eqx.Module):
     """Per-camera gray levels: image = background + contrast · (PSF ⊛ coverage).
 
-    psf_sigma_px is the standard deviation (pixels) of an optional Gaussian optical blur,
-    applied to the averaged coverage (it is linear, so the order does not matter).
+    psf_var_px2 is the variance (px², per image axis) of the optics' point spread function
+    (`psf_kernel`), applied to the averaged coverage (it is linear, so the order does not
+    matter) when a `psf_radius` is given: 0 is a perfectly sharp lens (the pixel's box
+    alone); a Gaussian PSF of σ px has variance σ².
     """
 
     background: Float[Array, ""]
     contrast: Float[Array, ""]
-    psf_sigma_px: Float[Array, ""]
+    psf_var_px2: Float[Array, ""]
 
-    def __init__(self, background, contrast, psf_sigma_px=0.0):
+    def __init__(self, background, contrast, psf_var_px2=0.0):
         f = jnp.result_type(float)
         self.background = jnp.asarray(background, f)
         self.contrast = jnp.asarray(contrast, f)
-        self.psf_sigma_px = jnp.asarray(psf_sigma_px, f)
+        self.psf_var_px2 = jnp.asarray(psf_var_px2, f)
 
     def apply(self, coverage: Float[Array, "H W"], psf_radius: int = 0) -> Float[Array, "H W"]:
         if psf_radius > 0:
-            coverage = _gaussian_blur(coverage, self.psf_sigma_px, psf_radius)
+            coverage = psf_blur(coverage, self.psf_var_px2, psf_radius)
         return self.background + self.contrast * coverage
 
 
-def _gaussian_blur(img, sigma, radius: int):
-    """Separable Gaussian with zero padding (coverage is 0 outside the crop by design)."""
-    x = jnp.arange(-radius, radius + 1, dtype=img.dtype)
-    # sigma = 0 gives the identity (a Kronecker delta), without dividing by zero.
-    w = jnp.exp(-(x * x) / (2.0 * sigma * sigma + 1e-12))
-    w = w / jnp.sum(w)
+# The fit's PSF kernel reaches this many pixels either side: variances up to 3 px² (a
+# Gaussian's σ ≤ 1.7 px) keep it non-negative (`psf_kernel`).
+PSF_RADIUS = 3
+
+
+def psf_kernel(var: Float[ArrayLike, ""], radius: int) -> Float[Array, "2*radius+1"]:
+    """A near-Gaussian 1-D kernel of variance `var` (px²) on 2·radius + 1 taps.
+
+    The radius-fold convolution of [u/4, 1 − u/2, u/4] with u = 2·var/radius: unit sum,
+    variance exactly `var`, Gaussian in the limit of many taps (the central limit; on 7
+    taps at var = 1 within 0.009 of the sampled Gaussian). It is a polynomial in var, so
+    a fit can estimate the PSF from 0: a sampled Gaussian exp(−x²/2σ²) has every
+    derivative 0 at σ = 0, where LM would never move it. Non-negative for 0 ≤ var ≤
+    radius; a small negative var (a pixel sharper than its box) is defined too, so that
+    the estimate of a sharp lens scatters about 0 without a bound.
+    """
+    u = 2.0 * jnp.asarray(var) / radius
+    g = jnp.stack([0.25 * u, 1.0 - 0.5 * u, 0.25 * u])
+    k = g
+    for _ in range(radius - 1):
+        k = jnp.convolve(k, g)
+    return k
+
+
+def psf_blur(
+    img: Float[Array, "H W"], var: Float[ArrayLike, ""], radius: int
+) -> Float[Array, "H W"]:
+    """`img` convolved with the separable PSF `psf_kernel(var, radius)` along both axes,
+    with zero padding (coverage is 0 outside the crop by design)."""
+    w = psf_kernel(var, radius).astype(img.dtype)
     img = jax.vmap(lambda row: jnp.convolve(row, w, mode="same"))(img)
     return jax.vmap(lambda col: jnp.convolve(col, w, mode="same"), in_axes=1, out_axes=1)(img)
 
@@ -1067,6 +1096,7 @@ def pmp_image(
     D: Float[ArrayLike, "N 3"],
     *,
     reference: int | None = None,
+    psf_radius: int = 0,
 ) -> Float[Array, "H W"]:
     """The traditional PMP model (eqs. 12–15): B(x) = 1/N Σ_i I_0(H_i x).
 
@@ -1093,4 +1123,4 @@ def pmp_image(
         return _bilinear(cov0, local)
 
     cov = jnp.mean(jax.vmap(warp)(r, D), axis=0)
-    return photometry.apply(cov)
+    return photometry.apply(cov, psf_radius)

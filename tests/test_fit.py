@@ -42,7 +42,7 @@ from jaxblur.fit import (
 from jaxblur.io import Capture, load_capture
 from jaxblur.metrics import path_error
 from jaxblur.pipeline import prepare_capture
-from jaxblur.render import mean_coverage
+from jaxblur.render import PSF_RADIUS, mean_coverage, psf_blur
 
 SEED, BLUR, MOMENTS, N_TARGETS = 1, 6.0, 8, 2
 # Measured (seed 1, 2 CPU cores): path errors 0.022 and 0.012 mm (the arc; the best
@@ -188,11 +188,15 @@ def test_uncertainty_is_consistent(fits):
 
 def test_uncertainty_false_skips_only_the_uncertainty(scene, fits):
     """`solve(uncertainty=False)` (the pipeline's monocular and race fits) is the same fit
-    with D_cov, D_sd and crlb_mm left NaN."""
+    with D_cov, D_sd and crlb_mm left NaN, and without the kept fit's PSF stage: the same
+    as `FitConfig(psf="none")` (which shares the compiled fit), and no better in AIC than
+    the default (the PSF stage keeps only what lowers it)."""
     _, problems, _, _, _ = scene
     bare = solve(problems[0], uncertainty=False)
-    np.testing.assert_allclose(np.asarray(bare.D), np.asarray(fits[0].D), atol=1e-12, rtol=0)
-    assert int(bare.steps) == int(fits[0].steps) and float(bare.aic) == float(fits[0].aic)
+    sharp = solve(problems[0], FitConfig(psf="none"))
+    np.testing.assert_allclose(np.asarray(bare.D), np.asarray(sharp.D), atol=1e-12, rtol=0)
+    assert int(bare.steps) == int(sharp.steps) and float(bare.aic) == float(sharp.aic)
+    assert float(fits[0].aic) <= float(bare.aic) and int(fits[0].steps) > int(bare.steps)
     assert np.isnan(float(bare.crlb_mm)) and np.all(np.isnan(np.asarray(bare.D_sd)))
     assert np.all(np.isnan(np.asarray(bare.D_cov)))
 
@@ -208,12 +212,11 @@ def test_jaxopt_agrees_with_optimistix(scene, fits):
 def test_non_convergence_is_reported(scene, fits):
     """A fit stopped by its step limit, the config's (compiled) or the problem's own
     (`solve(max_steps=)`, data), says so and is not passed off as the full fit."""
-    _, problems, true_paths, _, _ = scene
-    full = path_error(np.asarray(fits[1].D), true_paths[1])
+    _, problems, _, _, _ = scene
     res = solve(problems[1], FitConfig(max_steps=2))
-    assert not bool(res.converged)
-    # Not a silent success either: it stopped far from where the full fit goes.
-    assert path_error(np.asarray(res.D), true_paths[1]) > 2.0 * full
+    # Every stage stopped at 2 steps, short of the full fit's; the path may well be near
+    # (on this easy dot its error is the full fit's, 0.011 mm), but it says it stopped.
+    assert not bool(res.converged) and int(res.steps) < int(fits[1].steps)
     # The dynamic limit, on one stage (degree 2): at most 2 steps, not converged; with a
     # limit it does not reach, the same fit as without one.
     capped = solve(problems[1], degrees=[2], arc=False, uncertainty=False, max_steps=2)
@@ -254,8 +257,9 @@ def test_shot_gain_reads_the_noise_off_the_residuals(scene, fits):
     observed = []
     for c in range(2):
         crop = dataclasses.replace(p.crops[c], u0=0, v0=0)
-        cov = np.asarray(mean_coverage(crop, p.target, res.r_sub, res.D_sub))
-        b, a = np.asarray(res.photometry[c])
+        b, a, v = np.asarray(res.photometry[c])
+        cov = mean_coverage(crop, p.target, res.r_sub, res.D_sub)
+        cov = np.asarray(psf_blur(cov, v, PSF_RADIUS))  # the fit's model image, as shot_gain
         var = 4.0 + 0.05 * a * cov
         observed.append(jnp.asarray(b + a * cov + np.sqrt(var) * rng.normal(size=cov.shape)))
     noisy = dataclasses.replace(p, observed=tuple(observed))
@@ -292,12 +296,15 @@ def test_residual_jacobian_equals_plain_ad(scene):
     """The residuals' Jacobian that LM uses (a dense per-camera matrix assembled from the
     renderer's per-sample blocks, `fit._camera_image`) equals plain forward-mode AD of the
     whole image (`jacobian="generic"`) with respect to the parameters, for the stereo and
-    a monocular problem, and so does the derivative with respect to the problem's data (the
-    left crop's rays, as in the calibration sensitivities of experiments/gradcheck.py)."""
+    a monocular problem, with both cameras' PSF at 0.3 px² (its blur of the coverage's
+    columns and its own column), and so does the derivative with respect to the problem's
+    data (the left crop's rays, as in the calibration sensitivities of
+    experiments/gradcheck.py)."""
     _, problems, _, _, rig = scene
     rng = np.random.default_rng(0)
     for prob in (problems[0], monocular(problems[0], 1, rig)):
         z = initial_params(prob) + 0.05 * rng.standard_normal(initial_params(prob).shape)
+        z = z.at[jnp.array([-4, -1])].set(3.0)  # the PSF variances, in units of 0.1 px²
         block = np.asarray(jax.jit(jax.jacfwd(residuals))(z, prob))
         plain = np.asarray(jax.jit(jax.jacfwd(lambda z, p: residuals(z, p, "generic")))(z, prob))
         assert np.abs(block).max() > 1.0  # the images do depend on the parameters

@@ -12,6 +12,7 @@ import dataclasses
 import json
 import os
 import shutil
+import warnings
 
 import cv2
 import jax
@@ -87,6 +88,7 @@ def test_result_json_follows_the_contract(run):
         assert isinstance(tg["steps"], int) and tg["steps"] > 0
         assert tg["path_model"] == "arc" or tg["path_model"] in {"poly2", "poly4", "poly6"}
         assert tg["noise_sigma"] > 0 and tg["residual_rms"] > 0
+        assert len(tg["psf_var_px2"]) == 2 and all(abs(v) < 0.05 for v in tg["psf_var_px2"])
         for key, fields in (
             ("moments", {"t", "D_mm", "r_rad", "D_sd_mm"}),
             ("initial_moments", {"t", "D_mm", "r_rad"}),
@@ -258,6 +260,35 @@ def test_shot_noise_is_found_and_weighted(run):
     for bad in (-1.0, "bogus"):
         with pytest.raises(ValueError, match=f"gain={bad!r}"):
             fit_capture(noisy, progress=False, gain=bad)
+
+
+def test_the_optics_blur_is_found_and_fitted(run, tmp_path):
+    """The fixture's dots (a sharp lens) fit PSF variances near 0 px². The same scene
+    seen through optics that blur it (a Gaussian of σ = 0.7 px: 0.49 px²): the fit finds
+    both cameras' variances, its residuals are at the noise and its paths near the
+    truth; held sharp (`FitConfig(psf="none")`), the paths are far off. Measured: 0.50–0.53
+    px², errors 0.027 / 0.017 mm against 0.59 / 0.38 mm held sharp."""
+    _, _, _, fitted, _, _ = run
+    for f in fitted:
+        assert np.all(np.abs(np.asarray(f.result.photometry)[:, 2]) < 0.05), f.result.photometry
+    folder = tmp_path / "psf"
+    truth = synth.synthesize(
+        folder, seed=SEED, blur_px=BLUR, moments=MOMENTS, n_targets=N_TARGETS, psf_sigma_px=0.7
+    )
+    capture = load_capture(folder)
+    blurred, _ = fit_capture(capture, progress=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # held sharp, a fit may not converge: not the point
+        sharp, _ = fit_capture(capture, FitConfig(psf="none"), progress=False)
+    assert len(blurred) == len(sharp) == N_TARGETS
+    for f, g in zip(blurred, sharp, strict=True):
+        v = np.asarray(f.result.photometry)[:, 2]
+        assert np.all(np.abs(v - 0.49) < 0.12), v
+        assert np.all(np.abs(np.asarray(g.result.photometry)[:, 2]) < 1e-4)  # held (pinned)
+        assert float(f.result.residual_rms) <= 1.05 * float(f.result.noise_sigma)
+        err = _nearest_error(np.asarray(f.result.D), _true_paths(truth))
+        assert err <= 2.0 * float(f.result.crlb_mm), (err, float(f.result.crlb_mm))
+        assert _nearest_error(np.asarray(g.result.D), _true_paths(truth)) > 4.0 * err
 
 
 def test_workers_must_be_positive(run):

@@ -285,6 +285,31 @@ def centre_crop(rig):
     return render.make_crop(rig.left, *CENTRE, 48, 48, window=40)
 
 
+def test_psf_kernel_is_the_binomial_and_blurs_as_opencv():
+    """`render.psf_kernel`: at var = radius/2 the binomial kernel C(2r, k)/4^r (Pascal's
+    triangle), unit sum, variance var, the identity at 0 with a non-zero derivative there
+    (a fit can leave 0); `psf_blur` = OpenCV's separable filter with a zero border."""
+    import math
+
+    import cv2
+
+    r = render.PSF_RADIUS
+    binom = np.array([math.comb(2 * r, k) for k in range(2 * r + 1)]) / 4.0**r
+    np.testing.assert_allclose(render.psf_kernel(r / 2, r), binom, rtol=0, atol=1e-15)
+    x = np.arange(-r, r + 1)
+    for var in (0.0, 0.1, 0.49, 1.0, float(r)):
+        k = np.asarray(render.psf_kernel(var, r))
+        assert abs(k.sum() - 1.0) < 1e-14 and abs((k * x * x).sum() - var) < 1e-14
+        assert k.min() >= -1e-15, var
+    np.testing.assert_array_equal(render.psf_kernel(0.0, r), (x == 0).astype(float))
+    dk = jax.jacfwd(lambda v: render.psf_kernel(v, r))(0.0)
+    np.testing.assert_allclose(dk, np.where(np.abs(x) == 1, 0.5, np.where(x == 0, -1.0, 0.0)))
+    img = np.random.default_rng(0).random((20, 17))
+    k = np.asarray(render.psf_kernel(0.49, r))
+    ref = cv2.sepFilter2D(img, -1, k, k, borderType=cv2.BORDER_CONSTANT)
+    np.testing.assert_allclose(render.psf_blur(jnp.asarray(img), 0.49, r), ref, atol=1e-12)
+
+
 def test_no_motion_is_the_sharp_image(centre_crop, target, phot, fast_render):
     r, D = _path(2, 0.0, centre=(0.0, 0.0, 1000.0))
     r = jnp.broadcast_to(r[:1], r.shape)
