@@ -327,6 +327,16 @@ PSF_SEARCH_VAR = 0.1
 # where it would end; if it wins anyway it goes on from where it stopped (and, not
 # converged, brings in the stereo starts: `_fits_badly`).
 RACE_STEPS = 20
+# A dot whose fitted normal turns by more than this over the exposure (rad, the largest
+# change of rx or ry from the first moment to the last) is fitted once more from its own
+# path with the tilt reversed in time (the normal of moment i that of moment N + 1 − i),
+# all stages, and keeps the fit with the lower AIC. From a start that faces the rig the
+# direction in which the tilt changes is a coin toss that the path then follows: a dot
+# whose normal turned by 0.3 rad (experiments/robustness.py, "tumble", seed 1) ended
+# 0.36 mm off, AIC 4937.7, where the fit from its reversed tilt found the arc at 4769.5,
+# 0.041 mm (the fit started from the truth: the same). Below the threshold the two basins
+# are one (Table 1's tilts turn by at most 0.05 rad).
+TILT_REVERSAL_RAD = 0.05
 # Each stage of a monocular fit (a view start) stops after this many LM steps. One view
 # leaves a long, shallow valley (the moments' depth and spacing along the image path): at
 # 30 px, seed 9's degree-4 stage ran to its 100 steps with χ² still falling (8943 after 5
@@ -405,6 +415,12 @@ def _race(prep, ks, run, lowest, which, best=None, best_problem=None, workers=1)
     return best, best_problem
 
 
+def _tilt_turn(r: FitResult) -> float:
+    """How far (rad) a fit's normal turns over the exposure (`TILT_REVERSAL_RAD`)."""
+    rr = np.asarray(r.r)
+    return float(np.max(np.abs(rr[-1, :2] - rr[0, :2])))
+
+
 def _fits_badly(r: FitResult) -> bool:
     """A race winner that did not converge or leaves residuals above `FALLBACK_RMS` σ."""
     return not (bool(r.converged) and float(r.residual_rms) <= FALLBACK_RMS * float(r.noise_sigma))
@@ -442,6 +458,8 @@ def _multistart(
     1's 29 captures the start with the lowest χ² at degree 2 was always the one whose
     full staged fit had the lowest AIC, and the higher-degree stages are the long ones.
     The winner alone gets the arc stage (`FitConfig.arc`), as do fits from one start.
+    A kept fit whose normal turns by more than `TILT_REVERSAL_RAD` is fitted once more,
+    all stages, from its own path with the tilt reversed in time (lower AIC kept).
     `run(problems, degrees=None, best=None, **kw)` fits a list of problems (one by one,
     or as one batch; the keywords as for `fit.solve`: `arc`, `uncertainty`,
     `max_steps`, `stall_chi2`) and returns their results. The monocular and race fits
@@ -476,6 +494,15 @@ def _multistart(
     if race:
         higher = [d for d in sorted(set(cfg.degrees)) if d > lowest[0]]
         best = run(best_problem, higher, best)  # then the arc, with `config.arc`
+    turned = [j for j, b in enumerate(best) if _tilt_turn(b) > TILT_REVERSAL_RAD]
+    if turned:
+        flipped = [
+            prep.problem_for(ks[j], np.asarray(best[j].r)[::-1], np.asarray(best[j].D))
+            for j in turned
+        ]
+        for j, alt in zip(turned, run(flipped), strict=True):
+            if float(alt.aic) < float(best[j].aic):
+                best[j] = alt
     # Report the streak-end path as the initial path (the contract's initial_moments).
     first = [prep.problems[k] for k in ks]
     return [dataclasses.replace(b, r0=p.r0, D0=p.D0) for b, p in zip(best, first, strict=True)]

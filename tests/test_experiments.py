@@ -79,3 +79,13 @@ def test_gradcheck_quick_renderer(tmp_path, capsys):
     assert res["ok"]
     assert (tmp_path / "gradcheck.json").exists()
     assert "relative error of jvp" in capsys.readouterr().out
+
+
+def test_robustness_tumbling_dot_is_fitted_from_its_reversed_tilt():
+    """experiments/robustness.py's "tumble" seed 1 (a path family the synth does not draw,
+    `OffPath`: the normal tilted 0.5 rad and turning 0.3 rad about a tilted axis): the
+    default fit went 0.36 mm off (8.8× its bound) in the basin of the reversed tilt until
+    `pipeline.TILT_REVERSAL_RAD`; now 0.041 mm, 1.6× the bound, as the fit from the truth."""
+    rob = _load("robustness")
+    (row,) = rob.run_variant("tumble", [1], 10.0)
+    assert row["converged"] and row["error_mm"] < 2.5 * row["crlb_mm"], row
