@@ -238,7 +238,7 @@ def test_block_jacobian_equals_plain_ad(small):
 
 
 def test_gradients_poses(small):
-    """Poses, through the windowed block custom_jvp, with a Gaussian PSF (σ = 0.7 px)."""
+    """Poses, through the windowed block custom_jvp, with a PSF of variance 0.7 px²."""
     crop = render.make_crop(small["cam"], small["u0"], small["v0"], SMALL, SMALL, window=16)
     tg = render.DotTarget(2.0)
     ph = render.Photometry(BG, CONTRAST, 0.7)
