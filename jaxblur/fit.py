@@ -48,6 +48,7 @@ from .render import (
     PSF_RADIUS,
     Crop,
     DotTarget,
+    Photometry,
     _all_zero,
     _instantiate,
     _is_zero,
@@ -481,7 +482,7 @@ def _camera_model(z, problem: FitProblem, c: int, jacobian: str):
     cD, cr, ph = _unpack(z, problem)
     r_sub, D_sub = problem.path.sub_poses(cD, cr)
     cov = mean_coverage(problem.crops[c], problem.target, r_sub, D_sub, jacobian=jacobian)
-    return ph[c, 0] + ph[c, 1] * psf_blur(cov, ph[c, 2], PSF_RADIUS)
+    return Photometry(*ph[c]).apply(cov, PSF_RADIUS)  # background, contrast, PSF
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
@@ -1054,8 +1055,8 @@ def shot_gain(problem: FitProblem, result: FitResult) -> tuple[float, float]:
             continue
         crop = dataclasses.replace(problem.crops[c], u0=0, v0=0)
         cov = _coverage_jit(crop, problem.target, result.r_sub, result.D_sub)
-        b, a, v = np.asarray(result.photometry[c], dtype=float)
-        m = b + a * np.asarray(psf_blur(cov, v, PSF_RADIUS))
+        b = float(result.photometry[c, 0])
+        m = np.asarray(Photometry(*result.photometry[c]).apply(cov, PSF_RADIUS))
         xs.append((m - b)[keep])
         ys.append((np.asarray(problem.observed[c]) - m)[keep] ** 2)
     x = np.concatenate(xs) if xs else np.zeros(0)
