@@ -595,7 +595,8 @@ def render_clean(
     (bounding box of its image + 4 px, rendered by `render_path_crop`). Dots add up, so
     crops may overlap as long as the dots do not. `psf_sigma_px` > 0 blurs the dots'
     light with a Gaussian of that σ (pixels) before it is added: the optics' blur, which
-    the fit's model does not have (the whole image is filtered, so no crop clips it).
+    the fit estimates as each camera's PSF (`fit.FitConfig.psf`; the whole image is
+    filtered, so no crop clips it).
     """
     if not psf_sigma_px >= 0:
         raise ValueError(f"`psf_sigma_px={psf_sigma_px}` must be ≥ 0")
