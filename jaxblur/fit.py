@@ -34,6 +34,7 @@ import warnings
 from collections.abc import Sequence
 from typing import Literal
 
+import cv2
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -74,6 +75,7 @@ __all__ = [
     "solve",
     "fit_target",
     "fit_batch",
+    "streak_misfit",
     "stack_problems",
     "shot_gain",
 ]
@@ -1036,6 +1038,19 @@ def fit_target(
 
 
 # ----------------------------------------------------------------------------- noise
+def _model_images(problem: FitProblem, result: FitResult):
+    """(camera, model image, weighted-pixel mask) of each camera with weighted pixels: the
+    model of the fit `result` (its sub-sample path and photometry, whatever path model it
+    kept) on `problem`'s crops."""
+    for c in range(2):
+        keep = np.asarray(problem.weight[c]) > 0
+        if not np.any(keep):
+            continue
+        crop = dataclasses.replace(problem.crops[c], u0=0, v0=0)
+        cov = _coverage_jit(crop, problem.target, result.r_sub, result.D_sub)
+        yield c, np.asarray(Photometry(*result.photometry[c]).apply(cov, PSF_RADIUS)), keep
+
+
 def shot_gain(problem: FitProblem, result: FitResult) -> tuple[float, float]:
     """How the residuals' variance grows with the signal: (gain, its standard error).
 
@@ -1049,14 +1064,8 @@ def shot_gain(problem: FitProblem, result: FitResult) -> tuple[float, float]:
     (nothing to tell the gain by).
     """
     xs, ys = [], []
-    for c in range(2):
-        keep = np.asarray(problem.weight[c]) > 0
-        if not np.any(keep):
-            continue
-        crop = dataclasses.replace(problem.crops[c], u0=0, v0=0)
-        cov = _coverage_jit(crop, problem.target, result.r_sub, result.D_sub)
+    for c, m, keep in _model_images(problem, result):
         b = float(result.photometry[c, 0])
-        m = np.asarray(Photometry(*result.photometry[c]).apply(cov, PSF_RADIUS))
         xs.append((m - b)[keep])
         ys.append((np.asarray(problem.observed[c]) - m)[keep] ** 2)
     x = np.concatenate(xs) if xs else np.zeros(0)
@@ -1078,6 +1087,28 @@ def shot_gain(problem: FitProblem, result: FitResult) -> tuple[float, float]:
     e = y - X @ coef
     spread = float(np.sum(omega * e**2)) / max(len(y) - 2, 1)
     return float(coef[1]), float(np.sqrt(A[1, 1] * max(spread, 1.0)))
+
+
+def streak_misfit(problem: FitProblem, result: FitResult) -> float:
+    """χ² per pixel of the whitened residuals on the dot's streak: the weighted pixels
+    where the fit's model image (`result` on `problem`'s crops, as in `shot_gain`)
+    differs from its background by more than 2 % of the contrast, and the 2 pixels
+    around them (where a misplaced model leaves the data's own streak).
+
+    ≈ 1 where the model explains the streak to the noise. The crop's residual RMS says
+    the same diluted by the background pixels around the streak, and it is read against a
+    σ that is itself estimated from the crop's border (a few % error): a fit in a wrong
+    basin shows here first (`pipeline.RING_MISFIT`). NaN where no pixel carries signal.
+    """
+    chi2, n = 0.0, 0
+    for c, m, keep in _model_images(problem, result):
+        b, a = (float(x) for x in result.photometry[c, :2])
+        dot = (np.abs(m - b) > 0.02 * abs(a)).astype(np.uint8)
+        near = cv2.dilate(dot, np.ones((5, 5), np.uint8)).astype(bool) & keep
+        w = np.asarray(problem.weight[c])[near]
+        chi2 += float(np.sum(((np.asarray(problem.observed[c])[near] - m[near]) * w) ** 2))
+        n += int(near.sum())
+    return chi2 / n if n else float("nan")
 
 
 # ----------------------------------------------------------------------------- batches

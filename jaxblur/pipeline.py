@@ -35,6 +35,7 @@ from .fit import (
     shot_gain,
     solve,
     stack_problems,
+    streak_misfit,
 )
 from .io import Capture, load_capture, write_result
 from .render import DotTarget, moment_times, ring_for, substeps_for, window_for
@@ -337,6 +338,21 @@ RACE_STEPS = 20
 # 0.041 mm (the fit started from the truth: the same). Below the threshold the two basins
 # are one (Table 1's tilts turn by at most 0.05 rad).
 TILT_REVERSAL_RAD = 0.05
+# A kept fit that leaves the dot's streak unexplained (`fit.streak_misfit`, χ² per pixel on
+# the streak, above this) is raced once more from `LOOP_PHASES` closed-loop starts
+# (`loop_starts`), and keeps the best of them where its AIC is lower. A near-full turn
+# (290–360°, experiments/robustness.py "fullturn") seen nearly edge-on makes a streak that
+# a back-and-forth path also draws: from the straight starts, 2 of 6 such dots at 10 px
+# ended 1.7 mm off, in a folded path (misfit 3.1 and 1.9; AIC 7295 where the fit from
+# the truth ends at 6073), and 2 of the 6 loop starts of one of them found the truth's
+# minimum. The kept fits of Table 1's 30 captures and the other full turns measured
+# 0.86–1.14 (its spread is the noise's and the border σ estimate's, a few %). A dot
+# whose kept model is a polynomial though the arc was fitted is raced from them too: the
+# arc was kept on all of Table 1's 30 dots (helical arcs), and a 3 px full turn ended
+# 0.53 mm off at degree 6, misfit 1.07 (AIC 4697.8; its loop race: the arc, 4621.5,
+# 0.045 mm, as the fit from the truth).
+LOOP_MISFIT = 1.3
+LOOP_PHASES = 6
 # Each stage of a monocular fit (a view start) stops after this many LM steps. One view
 # leaves a long, shallow valley (the moments' depth and spacing along the image path): at
 # 30 px, seed 9's degree-4 stage ran to its 100 steps with χ² still falling (8943 after 5
@@ -421,6 +437,24 @@ def _tilt_turn(r: FitResult) -> float:
     return float(np.max(np.abs(rr[-1, :2] - rr[0, :2])))
 
 
+def loop_starts(D: np.ndarray, phases: int = LOOP_PHASES) -> list[np.ndarray]:
+    """Closed-loop starts from a fitted path D (N, 3): the ellipse in the plane of D's two
+    principal axes, of the same spread (a uniform sweep of a semi-axis a has standard
+    deviation a/√2), swept once over the exposure from `phases` evenly spaced starting
+    angles (`LOOP_MISFIT`). One sense of rotation: the other sense from angle φ is the
+    time reversal of this one from another angle, and draws the same streak."""
+    D = np.asarray(D, dtype=float)
+    c = D.mean(axis=0)
+    _, S, Vt = np.linalg.svd(D - c, full_matrices=False)
+    a = S[:2] * np.sqrt(2.0 / len(D))
+    sweep = 2.0 * np.pi * np.asarray(moment_times(len(D)))
+    out = []
+    for k in range(phases):
+        phi = 2.0 * np.pi * k / phases + sweep
+        out.append(c + a[0] * np.cos(phi)[:, None] * Vt[0] + a[1] * np.sin(phi)[:, None] * Vt[1])
+    return out
+
+
 def _fits_badly(r: FitResult) -> bool:
     """A race winner that did not converge or leaves residuals above `FALLBACK_RMS` σ."""
     return not (bool(r.converged) and float(r.residual_rms) <= FALLBACK_RMS * float(r.noise_sigma))
@@ -503,9 +537,47 @@ def _multistart(
         for j, alt in zip(turned, run(flipped), strict=True):
             if float(alt.aic) < float(best[j].aic):
                 best[j] = alt
+    if race:
+        best = _loops(prep, ks, run, best, max(cfg.degrees), cfg.arc, workers)
     # Report the streak-end path as the initial path (the contract's initial_moments).
     first = [prep.problems[k] for k in ks]
     return [dataclasses.replace(b, r0=p.r0, D0=p.D0) for b, p in zip(best, first, strict=True)]
+
+
+def _loops(prep, ks, run, best, degree: int, arc: bool, workers: int) -> list[FitResult]:
+    """The dots whose kept fit leaves their streak unexplained (`LOOP_MISFIT`) or, with
+    the arc fitted (`arc`), kept a polynomial over it, raced from the loop starts around
+    their path at `degree` (`RACE_STEPS` each); the best goes on through the remaining
+    stages (the arc, the PSF, the bound) and is kept where its AIC is lower."""
+    looped = [
+        j
+        for j, (k, b) in enumerate(zip(ks, best, strict=True))
+        if (arc and int(b.degree) >= 0) or streak_misfit(prep.problems[k], b) > LOOP_MISFIT
+    ]
+    if not looped:
+        return best
+
+    def phase(i):
+        ps = [
+            prep.problem_for(
+                ks[j],
+                np.repeat(np.asarray(best[j].r).mean(0, keepdims=True), len(best[j].r), 0),
+                loop_starts(best[j].D)[i],
+            )
+            for j in looped
+        ]
+        kw = {"arc": False, "uncertainty": False, "max_steps": RACE_STEPS}
+        return ps, run(ps, [degree], **kw)
+
+    with ThreadPoolExecutor(max(1, min(workers, LOOP_PHASES))) as pool:
+        raced = list(pool.map(phase, range(LOOP_PHASES)))
+    best = list(best)
+    for n, j in enumerate(looped):
+        ps, rs = min(((ps[n], rs[n]) for ps, rs in raced), key=lambda x: float(x[1].aic))
+        (alt,) = run([ps], [degree], [rs])
+        if float(alt.aic) < float(best[j].aic):
+            best[j] = alt
+    return best
 
 
 def _pooled_gain(prep: PreparedCapture, fitted: list[FittedTarget]) -> tuple[float, float, float]:

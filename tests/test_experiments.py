@@ -89,3 +89,17 @@ def test_robustness_tumbling_dot_is_fitted_from_its_reversed_tilt():
     rob = _load("robustness")
     (row,) = rob.run_variant("tumble", [1], 10.0)
     assert row["converged"] and row["error_mm"] < 2.5 * row["crlb_mm"], row
+
+
+@pytest.mark.parametrize("blur, seed", [(10.0, 2), (3.0, 3)])
+def test_robustness_full_turn_is_fitted_from_a_loop_start(blur, seed):
+    """experiments/robustness.py's "fullturn" captures (arcs of 290–360°) that the fit
+    from the straight starts left in a back-and-forth path at degree 6: at 10 px seed 2
+    (305°, seen nearly edge-on: a flat ring 10 × 3 px) 1.69 mm off, 22× its bound, its
+    streak misfit 3.1 (`fit.streak_misfit`); at 3 px seed 3, 0.53 mm, 6×, misfit 1.07.
+    Raced from the loop starts (`pipeline.LOOP_MISFIT`): 0.011 and 0.045 mm, the arc, as
+    the fits from the truth."""
+    rob = _load("robustness")
+    (row,) = rob.run_variant("fullturn", [seed], blur)
+    assert row["converged"] and row["model"] == "arc", row
+    assert row["error_mm"] < 2.0 * row["crlb_mm"], row

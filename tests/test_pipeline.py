@@ -29,6 +29,7 @@ from jaxblur.pipeline import (
     MISFIT_RMS,
     _multistart,
     fit_capture,
+    loop_starts,
     prepare_capture,
     result_dict,
 )
@@ -375,3 +376,25 @@ def test_view_starts_find_the_basin_a_straight_start_misses(tmp_path):
     assert bool(f.result.converged)
     assert err <= 2.0 * float(f.result.crlb_mm), (err, float(f.result.crlb_mm))
     assert float(f.result.residual_rms) <= 1.1 * float(f.result.noise_sigma)
+
+
+def test_loop_starts_sweep_the_paths_ellipse():
+    """`loop_starts` of a path that sweeps an ellipse once (16 moments, uniform, tilted in
+    3D) give back that ellipse: with 16 phases, every start visits exactly the path's own
+    points (the same centre, axes and spread, read from its principal axes), in one sense
+    or the other."""
+    t = np.asarray(jaxblur.render.moment_times(16))
+    u1 = np.array([0.6, 0.8, 0.0])
+    u2 = np.array([0.0, 0.0, 1.0])
+    phi = 2.0 * np.pi * t
+    D = np.array([10.0, -5.0, 1000.0]) + 3.0 * np.cos(phi)[:, None] * u1
+    D = D + 1.2 * np.sin(phi)[:, None] * u2
+    starts = loop_starts(D, phases=16)
+    assert len(starts) == 16
+    for S in starts:
+        dist = np.linalg.norm(S[:, None, :] - D[None, :, :], axis=-1)
+        assert dist.min(axis=1).max() < 1e-9
+        # Moment after moment round the loop: the path's points in cyclic order.
+        hops = set(np.diff(dist.argmin(axis=1)) % 16)
+        assert hops in ({1}, {15}), hops
+    assert not np.allclose(starts[0], starts[1])
