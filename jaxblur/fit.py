@@ -118,7 +118,8 @@ class FitConfig(eqx.Module):
         top of the pixel's box (`render.psf_kernel`, `FitResult.photometry[:, 2]`). The
         search (starts, degrees, arc) holds it at 0; the kept fit is then fitted once
         more with both variances free, and that fit is kept if its AIC is lower ("auto",
-        the default), always ("fit"), or never: "none" (a lens known to be sharp). A
+        the default: only where its bound's Jacobian predicts a gain, `PSF_GAIN`),
+        always ("fit"), or never: "none" (a lens known to be sharp). A
         Gaussian blur of σ = 0.7 px that the model lacked biased the paths by 0.1–1 mm
         (experiments/robustness.py, "psf0.7"); free during the search too, the variance
         opened valleys that LM followed from straight starts (a 30 px dot to 6.7 mm, its
@@ -674,15 +675,32 @@ def _solve_z(problem: FitProblem, config: FitConfig):
     return z, state.iter_num, state.iter_num < config.max_steps
 
 
-def _uncertainty(z, problem: FitProblem, key):
-    J = jax.jacfwd(residuals)(z, problem)
-    F = J.T @ J  # Fisher information of the whitened residuals
-    # Pseudo-inverse through eigh: a parameter the data do not constrain (e.g. a tilt of
-    # a dot seen face-on) shows as a huge variance instead of a NaN.
+def _pinv_psd(F):
+    """Pseudo-inverse of a symmetric positive semi-definite matrix through eigh: a
+    parameter the data do not constrain (e.g. a tilt of a dot seen face-on) shows as a
+    huge variance instead of a NaN."""
     evals, evecs = jnp.linalg.eigh(F)
     tiny = evals.max() * 1e-14
     inv = jnp.where(evals > tiny, 1.0 / jnp.where(evals > tiny, evals, 1.0), 0.0)
-    cov_z = (evecs * inv) @ evecs.T
+    return (evecs * inv) @ evecs.T
+
+
+def _psf_gain(J, z, problem: FitProblem):
+    """The χ² that freeing both cameras' PSF variances would gain from z, to second
+    order: the Gauss–Newton step's predicted decrease gᵀF⁺g, with the variances' pins
+    (their rows of the Jacobian J and of the residuals) taken out. At a fit held sharp
+    and converged, this is the score test of the PSF; ≈ 0 where the PSF is free already."""
+    res = residuals(z, problem)
+    P = z.shape[0]
+    rows = res.shape[0] - P + _psf_index(P)  # the PSF's pin rows (`residuals`: pins last)
+    J = J.at[rows].set(0.0)
+    g = J.T @ res.at[rows].set(0.0)
+    return g @ (_pinv_psd(J.T @ J) @ g)
+
+
+def _uncertainty(z, problem: FitProblem, key):
+    J = jax.jacfwd(residuals)(z, problem)
+    cov_z = _pinv_psd(J.T @ J)  # the inverse Fisher information of the whitened residuals
 
     def positions(zz):
         cD, cr, _ = _unpack(zz, problem)
@@ -699,7 +717,7 @@ def _uncertainty(z, problem: FitProblem, key):
     L = V * jnp.sqrt(jnp.clip(ev, 0.0))
     e = jax.random.normal(key, (512, 3 * n), dtype=z.dtype) @ L.T
     crlb = jnp.mean(jnp.linalg.norm(e.reshape(512, n, 3), axis=-1))
-    return D_cov, D_sd, crlb
+    return D_cov, D_sd, crlb, _psf_gain(J, z, problem)
 
 
 def _image_fit(z, problem: FitProblem):
@@ -762,11 +780,12 @@ def _without_offsets(problem: FitProblem) -> FitProblem:
     )
 
 
-def _bound(problem: FitProblem, result: FitResult) -> FitResult:
+def _bound(problem: FitProblem, result: FitResult) -> tuple[FitResult, Array]:
     """`result` with its Fisher covariance and Cramér–Rao prediction (`_uncertainty`), for
-    the problem (path model and pins) it was fitted on."""
-    D_cov, D_sd, crlb = _uncertainty(result.params, problem, jax.random.PRNGKey(0))
-    return dataclasses.replace(result, D_cov=D_cov, D_sd=D_sd, crlb_mm=crlb)
+    the problem (path model and pins) it was fitted on; and, from the same Jacobian, the
+    χ² that freeing the PSF would gain (`_psf_gain`)."""
+    D_cov, D_sd, crlb, gain = _uncertainty(result.params, problem, jax.random.PRNGKey(0))
+    return dataclasses.replace(result, D_cov=D_cov, D_sd=D_sd, crlb_mm=crlb), gain
 
 
 _solve_jit = eqx.filter_jit(_fit_one)
@@ -792,11 +811,15 @@ def _layout_pins(path: PathModel, K: int, Kr: int) -> Array:
     return jnp.asarray(np.concatenate([pin.ravel(), np.zeros(2 * Kr), phot.ravel()]))
 
 
+def _psf_index(P: int) -> np.ndarray:
+    """The PSF variances' places in a parameter vector of length P: entry 2 of each
+    camera's photometry, the last 2 × 3 parameters."""
+    return P - 2 * _N_PHOT + 2 + _N_PHOT * np.arange(2)
+
+
 def _psf_pins(pin: Array, free: bool) -> Array:
-    """`pin` with both cameras' PSF variances free or held (batched or not): entry 2 of
-    each camera's photometry, the last 2 × 3 parameters."""
-    idx = pin.shape[-1] - 2 * _N_PHOT + 2 + _N_PHOT * np.arange(2)
-    return pin.at[..., idx].set(0.0 if free else _PIN)
+    """`pin` with both cameras' PSF variances free or held (batched or not)."""
+    return pin.at[..., _psf_index(pin.shape[-1])].set(0.0 if free else _PIN)
 
 
 def _psf_stage(run, problem: FitProblem, result: FitResult, config: FitConfig, always: bool):
@@ -811,6 +834,28 @@ def _psf_stage(run, problem: FitProblem, result: FitResult, config: FitConfig, a
     keep = jnp.isfinite(res.aic) & better
     pin = jnp.where(keep[..., None], free.pin, problem.pin)
     return dataclasses.replace(problem, pin=pin), _where(keep, res, result), res.steps
+
+
+# The kept fit's PSF stage (`FitConfig.psf` "auto") runs only where the bound's Jacobian
+# predicts that freeing the two variances lowers χ² by more than this (`_psf_gain`); the
+# AIC keeps them where χ² falls by more than 4 (their 2 × 2). Measured, predicted against
+# the stage's gain: 0.98–5.49 against 1.04–5.47 on five sharp dots of Table 1; 120.9
+# against 120.8 through a 0.08 px² blur; 4514 and 2015 against 4834 and 2503 through
+# σ = 0.7 px optics (second order: low where the blur is large, but far above this).
+PSF_GAIN = 2.0
+
+
+def _finish(run, bound, problem: FitProblem, result: FitResult, config: FitConfig, psf, always):
+    """The kept fit's bound and, with `psf`, its PSF stage (`_psf_stage`), `always` or
+    where the bound predicts a gain (`PSF_GAIN`), then that fit's own bound (batched or
+    not). Returns (the kept fit, the PSF stage's steps)."""
+    held, gain = bound(problem, result)
+    tried = jnp.full(gain.shape, always) | (gain > PSF_GAIN)
+    if not (psf and bool(jnp.any(tried))):
+        return held, 0
+    freed_problem, freed, steps = _psf_stage(run, problem, result, config, always)
+    freed, _ = bound(freed_problem, freed)
+    return _where(tried, freed, held), jnp.where(tried, steps, 0)
 
 
 def _with_phot_pins(pin: Array, problem: FitProblem) -> Array:
@@ -899,7 +944,7 @@ def _staged(
     `_STAGE_STALL`; if the degree kept is such a stage, it is finished at the problem's
     own `stall_chi2` from where it stopped (the polish) before the arc and the bound.
     With `uncertainty`, the model kept is fitted once more with the PSF free
-    (`_psf_stage`, `FitConfig.psf`) before the bound.
+    (`_psf_stage`, `FitConfig.psf`) where its bound predicts a gain (`_finish`).
     Stopping early: on Table 1's 29 captures × 4 starts, a degree that did not improve on
     the last never led to a better AIC at the next, and skipping it saves the longest
     stages (degree 6 often runs to `max_steps` when degree 4 already fits).
@@ -917,10 +962,10 @@ def _staged(
     config = dataclasses.replace(config, psf="auto")
     if config.path != "poly" or config.degree != "auto":
         res = run(problem, config)
-        if psf:
-            problem, best, steps = _psf_stage(run, problem, res, config, keep_psf)
-            res = dataclasses.replace(best, steps=res.steps + steps)
-        return bound(problem, res) if uncertainty else res
+        if not uncertainty:
+            return res
+        best, steps = _finish(run, bound, problem, res, config, psf, keep_psf)
+        return dataclasses.replace(best, steps=res.steps + steps)
     degrees = sorted(set(config.degrees if degrees is None else degrees))
     total_steps = 0 if best is None else best.steps
     active = None if best is None else jnp.ones(best.aic.shape, bool)
@@ -962,23 +1007,17 @@ def _staged(
         res = run(arc_problem, config)
         total_steps = total_steps + res.steps
         keep = res.aic < best.aic + ARC_AIC_MARGIN
-        if psf:  # on the model kept (on both, in a mixed batch)
+        if uncertainty:  # the model kept, its PSF and bound (both, in a mixed batch)
             if bool(jnp.any(keep)):
-                arc_problem, res, steps = _psf_stage(run, arc_problem, res, config, keep_psf)
+                res, steps = _finish(run, bound, arc_problem, res, config, psf, keep_psf)
                 total_steps = total_steps + jnp.where(keep, steps, 0)
             if not bool(jnp.all(keep)):
-                poly, best, steps = _psf_stage(run, poly, best, config, keep_psf)
+                best, steps = _finish(run, bound, poly, best, config, psf, keep_psf)
                 total_steps = total_steps + jnp.where(keep, 0, steps)
-        if uncertainty:  # each kept fit's bound on its own model (both, in a mixed batch)
-            res = bound(arc_problem, res) if bool(jnp.any(keep)) else res
-            best = bound(poly, best) if not bool(jnp.all(keep)) else best
         best = _where(keep, res, best)
-    else:
-        if psf:
-            poly, best, steps = _psf_stage(run, poly, best, config, keep_psf)
-            total_steps = total_steps + steps
-        if uncertainty:
-            best = bound(poly, best)
+    elif uncertainty:
+        best, steps = _finish(run, bound, poly, best, config, psf, keep_psf)
+        total_steps = total_steps + steps
     return dataclasses.replace(best, steps=total_steps)
 
 

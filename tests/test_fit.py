@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxblur import synth
+from jaxblur import fit, synth
 from jaxblur.fit import (
     FitConfig,
     FitProblem,
@@ -190,15 +190,54 @@ def test_uncertainty_false_skips_only_the_uncertainty(scene, fits):
     """`solve(uncertainty=False)` (the pipeline's monocular and race fits) is the same fit
     with D_cov, D_sd and crlb_mm left NaN, and without the kept fit's PSF stage: the same
     as `FitConfig(psf="none")` (which shares the compiled fit), and no better in AIC than
-    the default (the PSF stage keeps only what lowers it)."""
+    the default (the PSF stage keeps only what lowers it, and runs only where it is
+    predicted to, `fit.PSF_GAIN`)."""
     _, problems, _, _, _ = scene
     bare = solve(problems[0], uncertainty=False)
     sharp = solve(problems[0], FitConfig(psf="none"))
     np.testing.assert_allclose(np.asarray(bare.D), np.asarray(sharp.D), atol=1e-12, rtol=0)
     assert int(bare.steps) == int(sharp.steps) and float(bare.aic) == float(sharp.aic)
-    assert float(fits[0].aic) <= float(bare.aic) and int(fits[0].steps) > int(bare.steps)
+    assert float(fits[0].aic) <= float(bare.aic) and int(fits[0].steps) >= int(bare.steps)
     assert np.isnan(float(bare.crlb_mm)) and np.all(np.isnan(np.asarray(bare.D_sd)))
     assert np.all(np.isnan(np.asarray(bare.D_cov)))
+
+
+def test_psf_gain_predicts_the_psf_stage(scene, monkeypatch):
+    """The χ² that freeing the PSF gains, predicted from the bound's Jacobian at the fit
+    held sharp (`fit._psf_gain`), equals what the PSF stage then gains, to second order:
+    on the scene's first dot with its crops blurred by a PSF of 0.15 px² (measured: 731
+    predicted, 736 gained) and on its own crops (5.32 and 5.30). The default fit runs the
+    stage only where the prediction exceeds `fit.PSF_GAIN`."""
+    _, problems, _, _, _ = scene
+    prob = problems[0]
+    blurred = dataclasses.replace(
+        prob,
+        observed=tuple(
+            prob.phot0[c, 0] + psf_blur(prob.observed[c] - prob.phot0[c, 0], 0.15, PSF_RADIUS)
+            for c in range(2)
+        ),
+    )
+    gains = []
+    for p in (blurred, prob):
+        held = solve(p, FitConfig(psf="none"))
+        freed = solve(p, FitConfig(psf="fit"))
+        if int(held.degree) < 0:  # the arc kept: its problem, as `fit._as_arc` builds it
+            arc = dataclasses.replace(p.path, kind="arc")
+            pin = fit._layout_pins(arc, p.cD0.shape[0], p.cr0.shape[0])
+            kept = dataclasses.replace(p, path=arc, pin=fit._with_phot_pins(pin, p))
+        else:
+            kept = dataclasses.replace(p, pin=fit._pin_vector(p, held.degree))
+        _, gain = fit._bound_jit(fit._without_offsets(kept), held)
+        gained = float(held.chi2 - freed.chi2)
+        assert abs(float(gain) - gained) < 0.5 + 0.05 * gained, (float(gain), gained)
+        gains.append(float(gain))
+    assert gains[0] > 100.0 and gains[1] < 20.0, gains
+    sharp = held
+    monkeypatch.setattr(fit, "PSF_GAIN", gains[1] + 1.0)
+    skipped = solve(prob)
+    assert int(skipped.steps) == int(sharp.steps) and float(skipped.aic) == float(sharp.aic)
+    monkeypatch.setattr(fit, "PSF_GAIN", gains[1] - 1.0)
+    assert int(solve(prob).steps) > int(sharp.steps)
 
 
 def test_jaxopt_agrees_with_optimistix(scene, fits):
