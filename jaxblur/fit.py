@@ -1137,7 +1137,7 @@ def streak_misfit(problem: FitProblem, result: FitResult) -> float:
     ≈ 1 where the model explains the streak to the noise. The crop's residual RMS says
     the same diluted by the background pixels around the streak, and it is read against a
     σ that is itself estimated from the crop's border (a few % error): a fit in a wrong
-    basin shows here first (`pipeline.RING_MISFIT`). NaN where no pixel carries signal.
+    basin shows here first (`pipeline.LOOP_MISFIT`). NaN where no pixel carries signal.
     """
     chi2, n = 0.0, 0
     for c, m, keep in _model_images(problem, result):

@@ -493,7 +493,9 @@ def _multistart(
     full staged fit had the lowest AIC, and the higher-degree stages are the long ones.
     The winner alone gets the arc stage (`FitConfig.arc`), as do fits from one start.
     A kept fit whose normal turns by more than `TILT_REVERSAL_RAD` is fitted once more,
-    all stages, from its own path with the tilt reversed in time (lower AIC kept).
+    all stages, from its own path with the tilt reversed in time (lower AIC kept); one
+    that leaves its streak unexplained or keeps a polynomial over the arc is raced from
+    closed-loop starts around its path (`LOOP_MISFIT`, `loop_starts`; lower AIC kept).
     `run(problems, degrees=None, best=None, **kw)` fits a list of problems (one by one,
     or as one batch; the keywords as for `fit.solve`: `arc`, `uncertainty`,
     `max_steps`, `stall_chi2`) and returns their results. The monocular and race fits

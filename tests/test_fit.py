@@ -232,7 +232,7 @@ def test_psf_gain_predicts_the_psf_stage(scene, monkeypatch):
         assert abs(float(gain) - gained) < 0.5 + 0.05 * gained, (float(gain), gained)
         gains.append(float(gain))
     assert gains[0] > 100.0 and gains[1] < 20.0, gains
-    sharp = held
+    sharp = held  # the loop's last: the own crops' fit, held sharp
     monkeypatch.setattr(fit, "PSF_GAIN", gains[1] + 1.0)
     skipped = solve(prob)
     assert int(skipped.steps) == int(sharp.steps) and float(skipped.aic) == float(sharp.aic)
