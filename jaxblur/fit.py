@@ -685,12 +685,12 @@ def _pinv_psd(F):
     return (evecs * inv) @ evecs.T
 
 
-def _psf_gain(J, z, problem: FitProblem):
+def _psf_gain(J, res, z):
     """The χ² that freeing both cameras' PSF variances would gain from z, to second
-    order: the Gauss–Newton step's predicted decrease gᵀF⁺g, with the variances' pins
-    (their rows of the Jacobian J and of the residuals) taken out. At a fit held sharp
-    and converged, this is the score test of the PSF; ≈ 0 where the PSF is free already."""
-    res = residuals(z, problem)
+    order: the Gauss–Newton step's predicted decrease gᵀF⁺g from the residuals `res` at
+    z and their Jacobian J, with the variances' pins (their rows of J and res) taken out.
+    At a fit held sharp and converged, this is the score test of the PSF; ≈ 0 where the
+    PSF is free already."""
     P = z.shape[0]
     rows = res.shape[0] - P + _psf_index(P)  # the PSF's pin rows (`residuals`: pins last)
     J = J.at[rows].set(0.0)
@@ -699,7 +699,12 @@ def _psf_gain(J, z, problem: FitProblem):
 
 
 def _uncertainty(z, problem: FitProblem, key):
-    J = jax.jacfwd(residuals)(z, problem)
+    def with_value(zz):
+        res = residuals(zz, problem)
+        return res, res
+
+    # The residuals come along as the aux output: the primal pass of the Jacobian's.
+    J, res = jax.jacfwd(with_value, has_aux=True)(z)
     cov_z = _pinv_psd(J.T @ J)  # the inverse Fisher information of the whitened residuals
 
     def positions(zz):
@@ -717,7 +722,7 @@ def _uncertainty(z, problem: FitProblem, key):
     L = V * jnp.sqrt(jnp.clip(ev, 0.0))
     e = jax.random.normal(key, (512, 3 * n), dtype=z.dtype) @ L.T
     crlb = jnp.mean(jnp.linalg.norm(e.reshape(512, n, 3), axis=-1))
-    return D_cov, D_sd, crlb, _psf_gain(J, z, problem)
+    return D_cov, D_sd, crlb, _psf_gain(J, res, z)
 
 
 def _image_fit(z, problem: FitProblem):

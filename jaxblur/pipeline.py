@@ -558,16 +558,15 @@ def _loops(prep, ks, run, best, degree: int, arc: bool, workers: int) -> list[Fi
     ]
     if not looped:
         return best
+    # Each dot's starts: its loops, at its kept fit's mean tilt.
+    starts = {j: loop_starts(best[j].D) for j in looped}
+    tilts = {
+        j: np.repeat(np.asarray(best[j].r).mean(0, keepdims=True), len(best[j].r), 0)
+        for j in looped
+    }
 
     def phase(i):
-        ps = [
-            prep.problem_for(
-                ks[j],
-                np.repeat(np.asarray(best[j].r).mean(0, keepdims=True), len(best[j].r), 0),
-                loop_starts(best[j].D)[i],
-            )
-            for j in looped
-        ]
+        ps = [prep.problem_for(ks[j], tilts[j], starts[j][i]) for j in looped]
         kw = {"arc": False, "uncertainty": False, "max_steps": RACE_STEPS}
         return ps, run(ps, [degree], **kw)
 
