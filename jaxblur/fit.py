@@ -384,20 +384,25 @@ def prepare_problem(
         cD0=cD0,
         cr0=cr0,
         phot0=jnp.asarray(phot0),
-        scale_D=jnp.asarray(scale_D),
+        # The scalars get an explicit dtype: `jnp.asarray` of a Python float is weakly
+        # typed, and a weak leaf where another problem of the same shapes has a strong one
+        # (`monocular`'s depth_ref) keys a second compilation of the whole fit (~6 s).
+        scale_D=jnp.asarray(scale_D, float),
         r0=jnp.asarray(r_init),
         D0=jnp.asarray(D_init),
-        smooth_weight=jnp.asarray(1.0 / config.smoothness_mm if config.path == "free" else 0.0),
+        smooth_weight=jnp.asarray(
+            1.0 / config.smoothness_mm if config.path == "free" else 0.0, float
+        ),
         pin=_psf_pins(
             _layout_pins(path, cD0.shape[0], cr0.shape[0]),
             free=psf_search and config.psf != "none",
         ),
         depth_axis=jnp.asarray(rig.left.R)[2],
         depth_origin=jnp.asarray(rig.left.center),
-        depth_ref=jnp.asarray(z),
-        depth_weight=jnp.asarray(0.0),
+        depth_ref=jnp.asarray(z, float),
+        depth_weight=jnp.asarray(0.0, float),
         step_limit=jnp.asarray(NO_STEP_LIMIT, jnp.int32),
-        stall_chi2=jnp.asarray(_CHI2_STALL),
+        stall_chi2=jnp.asarray(_CHI2_STALL, float),
     )
     return problem, S
 
@@ -427,7 +432,7 @@ def monocular(
         depth_axis=axis,
         depth_origin=origin,
         depth_ref=jnp.mean((problem.D0 - origin) @ axis),
-        depth_weight=jnp.asarray(1.0 / depth_sd_mm),
+        depth_weight=jnp.asarray(1.0 / depth_sd_mm, float),
         # One view's PSF trades off against its path's length (a short streak or a
         # blurred blob): held sharp, the start is the path's shape alone.
         pin=_psf_pins(problem.pin, free=False),

@@ -22,7 +22,7 @@ import pytest
 import jaxblur
 from jaxblur import synth
 from jaxblur.detect import DetectionError
-from jaxblur.fit import FitConfig, prepare_problem, solve
+from jaxblur.fit import FitConfig, monocular, prepare_problem, solve
 from jaxblur.io import load_capture, write_capture, write_result
 from jaxblur.metrics import path_error
 from jaxblur.pipeline import (
@@ -313,6 +313,29 @@ def test_starts_in_threads_fit_as_one_after_another(run):
     (two,) = _multistart(prep, [0], run_fits, workers=2)
     for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(two), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_every_start_shares_one_compiled_fit(run):
+    """The problems of a dot's starts (the streak-end one, its constant-depth variant,
+    each view's monocular fit, a stereo problem built from a path) have the same pytree
+    and the same leaf types, weak typing included: what keys jit's cache, so one
+    compilation of the fit serves them all. A weakly typed scalar in one of them (a
+    Python float through `jnp.asarray`) once cost a second compilation, ~6 s a process."""
+    _, _, capture, _, _, _ = run
+    prep = prepare_capture(capture)
+    p = prep.problems[0]
+
+    def key(q):
+        return jax.tree.structure(q), [jax.typeof(x) for x in jax.tree.leaves(q)]
+
+    others = {
+        "depth": prep.alternatives[0],
+        "left view": monocular(p, 0, capture.rig),
+        "right view": monocular(p, 1, capture.rig),
+        "from a path": prep.problem_for(0, np.asarray(p.r0), np.asarray(p.D0) + 1.0),
+    }
+    for name, q in others.items():
+        assert key(q) == key(p), name
 
 
 def test_no_dot_found_names_the_image(run, tmp_path):
