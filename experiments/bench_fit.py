@@ -218,6 +218,13 @@ def main(argv: list[str] | None = None) -> dict:
         args.seed, args.blur, args.moments, args.targets, args.fit_dots = 1, 6.0, 8, 2, 1
         args.scipy_max_nfev = args.scipy_max_nfev or 3
 
+    if jax.config.jax_compilation_cache_dir:
+        # The bench never turns it on (`jaxblur.enable_compile_cache`); JAX's own setting
+        # (JAX_COMPILATION_CACHE_DIR) would make compile_s a load from disk.
+        print(
+            "WARNING: JAX's persistent compilation cache is on "
+            f"({jax.config.jax_compilation_cache_dir}): compile_s may be loads from it"
+        )
     with tempfile.TemporaryDirectory() as tmp:
         truths, probs, S, size, prep = canonical_problems(
             Path(tmp) / "cap", args.seed, args.blur, args.moments, args.targets

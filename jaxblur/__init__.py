@@ -11,6 +11,7 @@ from . import (  # noqa: F401
     render,
     synth,
 )
+from ._config import enable_compile_cache
 from .camera import Camera, StereoRig, distort, undistort
 from .fit import FitConfig, FitResult, fit_batch, solve, stack_problems
 from .io import (
@@ -41,6 +42,7 @@ __all__ = [
     "StereoRig",
     "blur_degree",
     "distort",
+    "enable_compile_cache",
     "euler_to_matrix",
     "fit_batch",
     "load_calibration",

@@ -14,6 +14,11 @@ def _build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="jaxblur",
         description="3D intra-frame paths of motion-blurred dots from calibrated stereo pairs.",
+        epilog=(
+            "Compiled functions are kept in $JAXBLUR_CACHE_DIR (default "
+            "~/.cache/jaxblur/xla; set it empty for no cache): a second run on crops of "
+            "the same size skips most of the compilation."
+        ),
     )
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -38,7 +43,12 @@ def _build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
+    from ._config import enable_compile_cache
     from .io import CaptureError
+
+    # Each command is a new process that would compile its fit again: keep the compiled
+    # functions on disk (JAXBLUR_CACHE_DIR; empty for none).
+    enable_compile_cache()
 
     try:
         return int(args.func(args) or 0)

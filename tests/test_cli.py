@@ -8,13 +8,16 @@ The capture is the scene of test_fit.py (two dots, 6 px, 8 moments), written by
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import subprocess
+import sys
 
 import cv2
 import numpy as np
 import pytest
 
-from jaxblur import cli
+from jaxblur import cli, enable_compile_cache
 from jaxblur.camera import StereoRig
 from jaxblur.io import load_calibration, save_calibration
 
@@ -163,3 +166,27 @@ def test_demo_prints_the_table(capsys):
     assert row[4] == "arc" or row[4] in {f"poly{d}" for d in (2, 4, 6)}, row
     initial, fitted, crlb = map(float, row[1:4])
     assert fitted <= 3.0 * crlb and fitted <= initial / 5.0
+
+
+def test_a_second_process_loads_its_compilations_from_the_cache(tmp_path):
+    """`jaxblur` keeps compiled functions in $JAXBLUR_CACHE_DIR: the first run of a
+    command writes them, a second run of the same work compiles nothing new (no new
+    entry) and writes the same output. Empty, no cache (this suite's setting)."""
+    cache = tmp_path / "cache"
+    env = os.environ | {"JAXBLUR_CACHE_DIR": str(cache)}
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+
+    def synth(out):
+        cmd = [sys.executable, "-m", "jaxblur.cli", "synth", str(out), "--seed", "2"]
+        done = subprocess.run(
+            [*cmd, "--blur", "6", "--moments", "8"], env=env, capture_output=True, text=True
+        )
+        assert done.returncode == 0, done.stderr
+        return sorted(p.name for p in cache.iterdir())
+
+    first = synth(tmp_path / "a")
+    assert first  # the renderer's compilations, written
+    assert synth(tmp_path / "b") == first  # all loaded: nothing compiled anew
+    assert (tmp_path / "a" / "left.png").read_bytes() == (tmp_path / "b" / "left.png").read_bytes()
+    assert os.environ["JAXBLUR_CACHE_DIR"] == ""
+    assert enable_compile_cache() is None
