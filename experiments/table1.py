@@ -11,8 +11,10 @@ truth, `jaxblur.pipeline.fit_capture` detects and fits it, and the row records:
   initial (triangulated streak ends) and fitted paths against truth.json, mean over dots
   (eps_optimized_max_mm: the largest);
 - crlb_mm: the error the Cramér–Rao bound predicts (`FitResult.crlb_mm`), mean over dots;
-- seconds_per_target: the median wall time of one dot's fit (`FittedTarget.seconds`; the
-  first fit of each crop size includes compilation, the median mostly does not);
+- seconds_per_target: the median wall time of one dot's fit after compilation
+  (`FittedTarget.seconds`; a capture whose fit compiled anything, as each new crop size,
+  substep count or window does, is fitted once more to time it warm: its row's
+  first_seconds has the time with compilation, compile_count how many compilations);
 - smp_rms, pmp_rms: RMS (gray levels) of observed − model over both crops, for the SMP
   renderer and for the traditional PMP model (homography warps of one sharp image, eqs.
   12–15) at the *same* fitted path and photometry (`jaxblur.plot.fit_images`): how much
@@ -29,6 +31,7 @@ DIR/table1.png. Progress lines go to stderr; `main` returns the rows.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import math
@@ -77,16 +80,42 @@ def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
+@contextlib.contextmanager
+def _counting_compilations():
+    """A list that gets one entry (its seconds) per XLA compilation run inside the block."""
+    from jax import monitoring
+
+    seen: list[float] = []
+
+    def listen(event, duration, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            seen.append(duration)
+
+    monitoring.register_event_duration_secs_listener(listen)
+    try:
+        yield seen
+    finally:
+        monitoring.unregister_event_duration_listener(listen)
+
+
 def run_one(folder: Path, seed: int, blur: float, config: FitConfig, pmp: bool = True) -> dict:
     """Synthesise, load and fit one one-dot capture; compare with its truth."""
     from jaxblur.plot import fit_images
 
     truth = synthesize(folder, seed=seed, blur_px=blur, n_targets=1)
     capture = load_capture(folder)
-    fitted, skipped = fit_capture(capture, config, progress=False)
+    with _counting_compilations() as compiles:
+        fitted, skipped = fit_capture(capture, config, progress=False)
     if not fitted:
         return {"seed": seed, "blur_px": blur, "fitted": False, "skipped": skipped}
     f = fitted[0]
+    first_seconds = warm_seconds = float(f.seconds)
+    if compiles:
+        # Compiled: time the same fit again, warm (deterministic: the same result).
+        (again,), _ = fit_capture(capture, config, progress=False)
+        if not np.array_equal(np.asarray(again.result.D), np.asarray(f.result.D)):
+            raise RuntimeError(f"seed {seed}, {blur:g} px: a second fit differs from the first")
+        warm_seconds = float(again.seconds)
     crop = f.target.crop_left  # the detector's crop: the streak and a few pixels around it
     Dt = np.array([m["D_mm"] for m in truth["targets"][0]["moments"]])
     row = {
@@ -97,7 +126,9 @@ def run_one(folder: Path, seed: int, blur: float, config: FitConfig, pmp: bool =
         "eps_initial_mm": float(path_error(np.asarray(f.result.D0), Dt)),
         "eps_optimized_mm": float(path_error(np.asarray(f.result.D), Dt)),
         "crlb_mm": float(f.result.crlb_mm),
-        "seconds": float(f.seconds),
+        "seconds": warm_seconds,
+        "first_seconds": first_seconds,
+        "compile_count": len(compiles),
         "converged": bool(f.result.converged),
         "steps": int(f.result.steps),
         "noise_sigma": float(f.result.noise_sigma),
@@ -185,7 +216,8 @@ def markdown(table: list[dict], seeds: int) -> str:
         "",
         f"One dot per capture, {seeds} seed(s) per blur level; σ = 2 gray levels on 8 bits. "
         "ε in mm (`metrics.path_error` against truth.json, mean over dots), blur degree "
-        "of the left crop (`metrics.blur_degree`), time = median seconds per dot's fit.",
+        "of the left crop (`metrics.blur_degree`), time = median seconds per dot's fit "
+        "after compilation.",
         "",
         "| blur (px) | blur degree | ε_i (mm) | ε_j (mm) | max ε_j | CRLB (mm) | s / dot "
         "| SMP rms | PMP rms | converged | dots |",
@@ -311,7 +343,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
                         f"ε_i {row['eps_initial_mm']:.3f}  ε_j {row['eps_optimized_mm']:.4f} mm  "
                         f"CRLB {row['crlb_mm']:.4f}  blur degree {row['blur_degree']:.2f}  "
                         f"{row['steps']} steps{'' if row['converged'] else ' NOT converged'}  "
-                        f"fit {row['seconds']:.1f}s  rms SMP {row['smp_rms']:.2f} "
+                        f"fit {row['seconds']:.1f}s (first {row['first_seconds']:.1f}s)  "
+                        f"rms SMP {row['smp_rms']:.2f} "
                         f"PMP {row['pmp_rms']:.2f}"
                     )
                 else:

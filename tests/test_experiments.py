@@ -57,6 +57,7 @@ def test_table1_quick(tmp_path, capsys):
     out = capsys.readouterr()
     assert out.out.startswith("blur_px,blur_degree,")  # the CSV on stdout
     assert "[1/1" in out.err  # a progress line on stderr
+    assert "(first " in out.err  # the time with compilation beside the warm one
 
 
 def test_table1_rejects_bad_seeds():
