@@ -25,7 +25,8 @@ truth, `jaxblur.pipeline.fit_capture` detects and fits it, and the row records:
     python experiments/table1.py --quick --out /tmp/t1          # 2 levels × 1 seed
 
 `--out DIR` writes DIR/table1.csv, DIR/table1.md (beside the paper's own numbers) and
-DIR/table1.png. Progress lines go to stderr; `main` returns the rows.
+DIR/table1.png at the end, and DIR/rows.json (one entry per capture) after every capture.
+Progress lines go to stderr; `main` returns the rows.
 """
 
 from __future__ import annotations
@@ -337,6 +338,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
             for seed in range(seeds):
                 row = run_one(Path(tmp) / f"b{blur:g}_s{seed}", seed, blur, config, not args.no_pmp)
                 rows.append(row)
+                if args.out is not None:
+                    # Kept as it grows: a run stopped or failing later keeps every row so far.
+                    args.out.mkdir(parents=True, exist_ok=True)
+                    _atomic_text(args.out / "rows.json", json.dumps(rows, indent=1))
                 el = time.perf_counter() - t0
                 if row["fitted"]:
                     note = (

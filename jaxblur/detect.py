@@ -547,6 +547,14 @@ def match_blobs(
 # ----------------------------------------------------------------------------- initial path
 
 
+# A pairing of the streak's ends is plausible only if both ends lie within this factor of
+# the triangulated blob centres' depth (in both cameras): far more depth change than any
+# dot makes within one exposure. A curved streak (a helical arc of 270°, 30 px) has ends
+# ~8 px off each other's epipolar lines in either pairing, and its rays then cross behind a
+# camera or near infinity (Table 1's 30 px seed 10: depths −3.6e14 and −2.7e17 mm).
+PAIRING_DEPTH_FACTOR = 2.0
+
+
 def _pairing(rig: StereoRig, bl: Blob, br: Blob, pairing_tol_px: float):
     """The triangulated start and end (2, 3) of a streak seen as `bl` and `br`.
 
@@ -554,21 +562,41 @@ def _pairing(rig: StereoRig, bl: Blob, br: Blob, pairing_tol_px: float):
     with the smaller epipolar error wins. When both errors are within `pairing_tol_px` of each
     other (the streak runs nearly along the epipolar lines, so the epipolar constraint cannot
     tell), the pairing whose ends differ less in depth wins: the crossed one of such a streak
-    adds ± its length to the disparity, a spurious depth change.
+    adds ± its length to the disparity, a spurious depth change. A pairing whose ends do not
+    both lie in front of both cameras, within `PAIRING_DEPTH_FACTOR` of the blob centres'
+    depth, is not taken; if neither is, the left streak's ends at the centres' depth
+    (`_constant_depth_ends`).
     """
     Dm = epipolar_distance(rig, bl.ends, br.ends)  # (2, 2)
     err = np.array([Dm[0, 0] + Dm[1, 1], Dm[0, 1] + Dm[1, 0]])
     right_ends = [br.ends, br.ends[::-1]]
     X = [_triangulate_np(rig, bl.ends, re) for re in right_ends]
-    in_front = [bool(np.all(np.concatenate(_depths(rig, x)) > 0)) for x in X]
+    centre = _triangulate_np(rig, bl.centroid, br.centroid)
+    zc = np.concatenate(_depths(rig, centre))
+    if not np.all(zc > 0):
+        raise DetectionError("the blob centres triangulate behind a camera")
+
+    def plausible(x):
+        z = np.stack(_depths(rig, x))  # (camera, end)
+        ratio = z / zc[:, None]
+        return bool(np.all((ratio > 1.0 / PAIRING_DEPTH_FACTOR) & (ratio < PAIRING_DEPTH_FACTOR)))
+
     order = [int(np.argmin(err)), int(np.argmax(err))] if err[0] != err[1] else [0, 1]
     if abs(err[0] - err[1]) <= pairing_tol_px:
         dz = [abs(float(np.diff(_depths(rig, x)[0])[0])) for x in X]
         order = [0, 1] if dz[0] <= dz[1] else [1, 0]
     for k in order:
-        if in_front[k]:
+        if plausible(X[k]):
             return X[k]
-    raise DetectionError("the streak's ends triangulate behind a camera in both pairings")
+    return _constant_depth_ends(rig, bl, float(zc[0]))
+
+
+def _constant_depth_ends(rig: StereoRig, bl: Blob, depth: float) -> np.ndarray:
+    """The left streak's ends (2, 3) on their viewing rays at the left-camera depth `depth`."""
+    xh, ok = _undistorted_h(rig.left, bl.ends)
+    if not np.all(ok):
+        raise DetectionError("the streak's ends could not be undistorted in the left camera")
+    return np.asarray(rig.left.center, float) + depth * (xh @ np.asarray(rig.left.R, float))
 
 
 def initial_path(

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import __version__
-from .detect import Target, find_targets, initial_path
+from .detect import DetectionError, Target, find_targets, initial_path
 from .fit import (
     FitConfig,
     FitProblem,
@@ -215,6 +215,18 @@ def prepare_capture(
             )
             continue
         usable.append(tg)
+    # Each dot's straight start; a dot that has none (its blob centres triangulate behind a
+    # camera, or its streak's ends cannot be undistorted) is skipped and listed, as a dot
+    # cut by the border is, and the others are fitted.
+    inits = []
+    for tg in list(usable):
+        try:
+            inits.append(initial_path(capture.rig, tg.left, tg.right, n, capture.radius_mm))
+        except DetectionError as err:
+            where = np.round(tg.left.centroid, 1).tolist()
+            warnings.warn(f"target at left {where}: no initial path ({err}): skipped", stacklevel=2)
+            skipped.append({"reason": "no_initial_path", "left_px": where, "detail": str(err)})
+            usable.remove(tg)
     if not usable:
         return PreparedCapture([], [], [], skipped, 0)
     shape = capture.left.shape
@@ -223,7 +235,6 @@ def prepare_capture(
     w = _round_up(max(max(t.crop_left.width, t.crop_right.width) for t in usable))
     h = _round_up(max(max(t.crop_left.height, t.crop_right.height) for t in usable))
     target = DotTarget(capture.radius_mm, capture.polarity)
-    inits = [initial_path(capture.rig, t.left, t.right, n, capture.radius_mm) for t in usable]
     S = config.substeps or substeps_for(max(moment_step_px(capture.rig, D0) for _r0, D0 in inits))
     window = max(
         window_for(cam, target, D0, margin_px=6.0)

@@ -6,6 +6,7 @@ straight 3D segment through OpenCV's camera model (cv2.undistortPoints for the p
 ray–plane intersection per time sample), so the detector meets perspective and distortion.
 """
 
+import json
 import math
 
 import cv2
@@ -407,3 +408,36 @@ def test_initial_path(P0, P1):
     assert normal @ _facing_normal(P0, P1) > 1 - 1e-6
     with pytest.raises(ValueError, match="moments"):
         initial_path(rig, tg.left, tg.right, 0, RADIUS)
+
+
+def test_a_curved_streak_whose_ends_do_not_triangulate_starts_at_the_centres_depth(tmp_path):
+    """A 270° helical arc of 30 px (the canonical capture of seed 10): its ends, from the
+    streak's principal axis, lie ~8 px off each other's epipolar lines in either pairing,
+    and both pairings triangulate behind the cameras (depths −3.6e14 and −2.7e17 mm). The
+    start is then the left streak's ends at the blob centres' depth, not an error (it was:
+    the whole capture failed). From it `jaxblur fit` fits the dot to 0.020 mm (bound
+    0.026)."""
+    from jaxblur import synth
+    from jaxblur.detect import PAIRING_DEPTH_FACTOR, _depths, _triangulate_np
+    from jaxblur.io import load_capture
+
+    synth.synthesize(tmp_path / "cap", seed=10, blur_px=30.0, n_targets=1)
+    cap = load_capture(tmp_path / "cap")
+    (tg,) = find_targets(cap.rig, cap.left, cap.right, cap.radius_mm, cap.polarity).targets
+    centre = _triangulate_np(cap.rig, tg.left.centroid, tg.right.centroid)
+    z = float(_depths(cap.rig, centre)[0][0])
+    for right_ends in (tg.right.ends, tg.right.ends[::-1]):  # the fallback is what is tested
+        ends_z = _depths(cap.rig, _triangulate_np(cap.rig, tg.left.ends, right_ends))[0]
+        assert not np.all((ends_z > z / PAIRING_DEPTH_FACTOR) & (ends_z < z * PAIRING_DEPTH_FACTOR))
+    r, D = initial_path(cap.rig, tg.left, tg.right, 16, cap.radius_mm)
+    np.testing.assert_allclose(np.asarray(cap.rig.left.depth(D)), z, rtol=1e-9)
+    # On the left rays of the streak's ends (to the undistortion's 1e-4 px): the left image
+    # of the start is the streak's axis.
+    uv = np.asarray(cap.rig.left.project(D[[0, -1]]))
+    step = (uv[1] - uv[0]) / 15
+    np.testing.assert_allclose(
+        np.stack([uv[0] - step / 2, uv[1] + step / 2]), tg.left.ends, atol=1e-3
+    )
+    truth = json.loads((tmp_path / "cap" / "truth.json").read_text())["targets"][0]
+    truth = np.array([m["D_mm"] for m in truth["moments"]])
+    assert path_error(D, truth) < 10.0  # a start: within the streak's extent (7.9 mm)

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 import jaxblur
-from jaxblur import synth
+from jaxblur import pipeline, synth
 from jaxblur.detect import DetectionError
 from jaxblur.fit import FitConfig, monocular, prepare_problem, solve
 from jaxblur.io import load_capture, write_capture, write_result
@@ -336,6 +336,28 @@ def test_every_start_shares_one_compiled_fit(run):
     }
     for name, q in others.items():
         assert key(q) == key(p), name
+
+
+def test_a_dot_without_a_start_is_skipped_and_listed(run, monkeypatch):
+    """A dot whose straight start cannot be built (`detect.initial_path` raises) is
+    skipped with a warning naming it and listed; the capture's other dot is prepared."""
+    _, _, capture, _, _, _ = run
+    real = pipeline.initial_path
+    calls = []
+
+    def first_fails(rig, left, right, *args, **kw):
+        calls.append(left.centroid)
+        if len(calls) == 1:
+            raise DetectionError("the blob centres triangulate behind a camera")
+        return real(rig, left, right, *args, **kw)
+
+    monkeypatch.setattr(pipeline, "initial_path", first_fails)
+    with pytest.warns(UserWarning, match="no initial path"):
+        prep = prepare_capture(capture)
+    assert len(prep.targets) == 1 and len(prep.problems) == 1
+    (entry,) = [s for s in prep.skipped if s["reason"] == "no_initial_path"]
+    np.testing.assert_allclose(entry["left_px"], np.round(calls[0], 1))
+    assert "behind a camera" in entry["detail"]
 
 
 def test_no_dot_found_names_the_image(run, tmp_path):
