@@ -218,15 +218,17 @@ def prepare_capture(
     # Each dot's straight start; a dot that has none (its blob centres triangulate behind a
     # camera, or its streak's ends cannot be undistorted) is skipped and listed, as a dot
     # cut by the border is, and the others are fitted.
-    inits = []
-    for tg in list(usable):
+    started, inits = [], []
+    for tg in usable:
         try:
             inits.append(initial_path(capture.rig, tg.left, tg.right, n, capture.radius_mm))
         except DetectionError as err:
             where = np.round(tg.left.centroid, 1).tolist()
             warnings.warn(f"target at left {where}: no initial path ({err}): skipped", stacklevel=2)
             skipped.append({"reason": "no_initial_path", "left_px": where, "detail": str(err)})
-            usable.remove(tg)
+            continue
+        started.append(tg)
+    usable = started
     if not usable:
         return PreparedCapture([], [], [], skipped, 0)
     shape = capture.left.shape

@@ -345,18 +345,19 @@ def test_a_dot_without_a_start_is_skipped_and_listed(run, monkeypatch):
     real = pipeline.initial_path
     calls = []
 
-    def first_fails(rig, left, right, *args, **kw):
+    def second_fails(rig, left, right, *args, **kw):
         calls.append(left.centroid)
-        if len(calls) == 1:
+        if len(calls) == 2:
             raise DetectionError("the blob centres triangulate behind a camera")
         return real(rig, left, right, *args, **kw)
 
-    monkeypatch.setattr(pipeline, "initial_path", first_fails)
+    monkeypatch.setattr(pipeline, "initial_path", second_fails)
     with pytest.warns(UserWarning, match="no initial path"):
         prep = prepare_capture(capture)
     assert len(prep.targets) == 1 and len(prep.problems) == 1
+    np.testing.assert_array_equal(prep.targets[0].left.centroid, calls[0])  # the first dot
     (entry,) = [s for s in prep.skipped if s["reason"] == "no_initial_path"]
-    np.testing.assert_allclose(entry["left_px"], np.round(calls[0], 1))
+    np.testing.assert_allclose(entry["left_px"], np.round(calls[1], 1))
     assert "behind a camera" in entry["detail"]
 
 
