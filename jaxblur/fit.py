@@ -656,7 +656,10 @@ def _solve_z(problem: FitProblem, config: FitConfig):
         )
         steps = sol.stats["num_steps"]
         ok = (sol.result == optx.RESULTS.successful) & (steps < problem.step_limit)
-        return sol.value, steps, ok
+        # The residuals at the solution are the solver's own at its last accepted point
+        # (LM accepts its first step, and `max_steps` ≥ 1): `_fit_one` need not render
+        # them again (one render of both crops a stage).
+        return sol.value, steps, ok, sol.state.f_info.residual
     with warnings.catch_warnings():
         # jaxopt ≥ 0.8.5 warns on import that it is unmaintained; it is a deliberate,
         # optional comparison solver here, and the warning would fail every run under
@@ -677,7 +680,7 @@ def _solve_z(problem: FitProblem, config: FitConfig):
         jit=True,
     )
     z, state = lm.run(z0, problem)
-    return z, state.iter_num, state.iter_num < config.max_steps
+    return z, state.iter_num, state.iter_num < config.max_steps, residuals(z, problem)
 
 
 def _pinv_psd(F):
@@ -730,9 +733,9 @@ def _uncertainty(z, problem: FitProblem, key):
     return D_cov, D_sd, crlb, _psf_gain(J, res, z)
 
 
-def _image_fit(z, problem: FitProblem):
-    """χ² of the image residuals and their RMS in gray levels (the whitening undone)."""
-    res = residuals(z, problem)
+def _image_fit(res, problem: FitProblem):
+    """χ² of the image residuals and their RMS in gray levels (the whitening undone), from
+    the whole residual vector `res` (`residuals`)."""
     n0 = problem.observed[0].size
     npx = n0 + problem.observed[1].size
     rms = jnp.sqrt(
@@ -745,14 +748,14 @@ def _image_fit(z, problem: FitProblem):
 
 def _fit_one(problem: FitProblem, config: FitConfig) -> FitResult:
     """LM on one problem; the uncertainty fields are NaN until `_bound` fills them."""
-    z, steps, ok = _solve_z(problem, config)
+    z, steps, ok, res = _solve_z(problem, config)
     cD, cr, ph = _unpack(z, problem)
     r, D = problem.path.poses(cD, cr)
     r_sub, D_sub = problem.path.sub_poses(cD, cr)
     K = problem.cD0.shape[0]
     free_orders = jnp.sum(problem.pin[: 3 * K : 3] == 0)
     degree = -1 if problem.path.kind == "arc" else free_orders - 1
-    chi2, rms = _image_fit(z, problem)
+    chi2, rms = _image_fit(res, problem)
     n = problem.path.moments
     nan = jnp.full((), jnp.nan, z.dtype)
     return FitResult(
