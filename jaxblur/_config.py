@@ -32,7 +32,7 @@ CACHE_MAX_BYTES = 2**30
 def enable_compile_cache(folder: str | os.PathLike | None = None) -> Path | None:
     """Keep compiled functions on disk (JAX's persistent compilation cache), so that a
     new process that fits crops of a size already seen loads the fit instead of
-    compiling it again: `jaxblur fit` on a one-dot capture, 31 s cold, 11 s from the
+    compiling it again: `jaxblur fit` on a one-dot capture, 32 s cold, 12 s from the
     cache (the rest is tracing, which no cache saves). The `jaxblur` command calls this.
 
     `folder` None: the environment variable ``JAXBLUR_CACHE_DIR`` if set (empty: no
