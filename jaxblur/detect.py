@@ -571,22 +571,20 @@ def _pairing(rig: StereoRig, bl: Blob, br: Blob, pairing_tol_px: float):
     err = np.array([Dm[0, 0] + Dm[1, 1], Dm[0, 1] + Dm[1, 0]])
     right_ends = [br.ends, br.ends[::-1]]
     X = [_triangulate_np(rig, bl.ends, re) for re in right_ends]
-    centre = _triangulate_np(rig, bl.centroid, br.centroid)
-    zc = np.concatenate(_depths(rig, centre))
+    Z = [np.stack(_depths(rig, x)) for x in X]  # each pairing's (camera, end) depths
+    zc = np.concatenate(_depths(rig, _triangulate_np(rig, bl.centroid, br.centroid)))
     if not np.all(zc > 0):
         raise DetectionError("the blob centres triangulate behind a camera")
-
-    def plausible(x):
-        z = np.stack(_depths(rig, x))  # (camera, end)
-        ratio = z / zc[:, None]
-        return bool(np.all((ratio > 1.0 / PAIRING_DEPTH_FACTOR) & (ratio < PAIRING_DEPTH_FACTOR)))
-
+    ratio = [z / zc[:, None] for z in Z]
+    plausible = [
+        bool(np.all((q > 1.0 / PAIRING_DEPTH_FACTOR) & (q < PAIRING_DEPTH_FACTOR))) for q in ratio
+    ]
     order = [int(np.argmin(err)), int(np.argmax(err))] if err[0] != err[1] else [0, 1]
     if abs(err[0] - err[1]) <= pairing_tol_px:
-        dz = [abs(float(np.diff(_depths(rig, x)[0])[0])) for x in X]
+        dz = [abs(float(z[0, 1] - z[0, 0])) for z in Z]
         order = [0, 1] if dz[0] <= dz[1] else [1, 0]
     for k in order:
-        if plausible(X[k]):
+        if plausible[k]:
             return X[k]
     return _constant_depth_ends(rig, bl, float(zc[0]))
 
