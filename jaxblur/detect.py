@@ -602,7 +602,6 @@ def initial_path(
     blob_left: Blob,
     blob_right: Blob,
     moments: int,
-    radius_mm: float,
     *,
     pairing_tol_px: float = 1.0,
 ) -> tuple[Float[np.ndarray, "N 3"], Float[np.ndarray, "N 3"]]:
@@ -620,14 +619,9 @@ def initial_path(
     this sign gives r ≈ 0 for a dot straight ahead of a camera (R(0) e_z is the optical axis).
     The blob's shape is not used for the tilt: the ellipse of a blurred, tilted disk mixes with
     the streak and would make the start worse more often than better.
-
-    `radius_mm` must be positive; it is not needed for this straight-line estimate (the ends
-    are found whatever the radius), and is taken so that refinements need no API change.
     """
     if int(moments) != moments or moments < 1:
         raise ValueError(f"`moments` must be a positive integer, got {moments}")
-    if not radius_mm > 0:
-        raise ValueError(f"`radius_mm` must be positive, got {radius_mm}")
     P = _pairing(rig, blob_left, blob_right, pairing_tol_px)
     t = (np.arange(1, int(moments) + 1) - 0.5) / int(moments)
     D = P[0] + t[:, None] * (P[1] - P[0])

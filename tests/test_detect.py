@@ -392,7 +392,7 @@ def test_initial_path(P0, P1):
     right = _noisy(_render("right", [(P0, P1)]), 2.0, seed=13)
     (tg,) = find_targets(rig, left, right, RADIUS).targets
     N = 16
-    r, D = initial_path(rig, tg.left, tg.right, N, RADIUS)
+    r, D = initial_path(rig, tg.left, tg.right, N)
     assert r.shape == (N, 3) and D.shape == (N, 3)
     t = (np.arange(1, N + 1) - 0.5) / N
     true = P0 + t[:, None] * (P1 - P0)
@@ -407,7 +407,7 @@ def test_initial_path(P0, P1):
     normal = np.asarray(euler_to_matrix(r[0]))[:, 2]
     assert normal @ _facing_normal(P0, P1) > 1 - 1e-6
     with pytest.raises(ValueError, match="moments"):
-        initial_path(rig, tg.left, tg.right, 0, RADIUS)
+        initial_path(rig, tg.left, tg.right, 0)
 
 
 def test_a_curved_streak_whose_ends_do_not_triangulate_starts_at_the_centres_depth(tmp_path):
@@ -429,7 +429,7 @@ def test_a_curved_streak_whose_ends_do_not_triangulate_starts_at_the_centres_dep
     for right_ends in (tg.right.ends, tg.right.ends[::-1]):  # the fallback is what is tested
         ends_z = _depths(cap.rig, _triangulate_np(cap.rig, tg.left.ends, right_ends))[0]
         assert not np.all((ends_z > z / PAIRING_DEPTH_FACTOR) & (ends_z < z * PAIRING_DEPTH_FACTOR))
-    r, D = initial_path(cap.rig, tg.left, tg.right, 16, cap.radius_mm)
+    r, D = initial_path(cap.rig, tg.left, tg.right, 16)
     np.testing.assert_allclose(np.asarray(cap.rig.left.depth(D)), z, rtol=1e-9)
     # On the left rays of the streak's ends (to the undistortion's 1e-4 px): the left image
     # of the start is the streak's axis.
