@@ -2,21 +2,21 @@
 
 One synthetic canonical capture (`jaxblur.synth.synthesize`: high-fidelity images with
 known truth), its dots detected and their problems prepared as `pipeline.fit_capture` does
-(`jaxblur.detect`, `jaxblur.fit.prepare_problem`: one crop size, one substep count), every
+(`jaxblur.prepare.prepare_capture`: one crop size, one set of static sizes), every
 method started from the same initial path. Timed after compilation, side by side:
 
 - what `jaxblur fit` runs for a dot: the two view starts (each from a monocular fit)
-  racing at degree 2, the winner's higher degrees and the arc (`pipeline._multistart`,
-  default `starts=2`), the starts in `pipeline.default_workers()` threads: the
+  racing at degree 2, the winner's higher degrees and the arc (`search.fit_dots`,
+  default `starts="views"`), the starts in `search.default_workers()` threads: the
   headline, fit_s_per_target; and the same with the starts one after another
   (workers=1, "fit_capture, 1 worker");
-- `fit.solve` with the default `FitConfig` from the streak-end start alone (the
-  `--starts 1` fit; its steps are median_steps), and the same `solve` with
+- `search.solve` with the default `FitConfig` from the streak-end start alone (the
+  `--starts ends` fit; its steps are median_steps), and the same `solve` with
   `FitConfig(solver="jaxopt")`;
 - one fixed least-squares problem (poly path of degree 3), solved by
-  1. `fit.solve`, Jacobian through the renderer's block-structured custom_jvp and windowed
+  1. `search.solve`, Jacobian through the renderer's block-structured custom_jvp and windowed
      evaluation (`render.mean_coverage`): "block";
-  2. `fit.solve` with `FitConfig(jacobian="generic")`: a plain average of
+  2. `search.solve` with `FitConfig(jacobian="generic")`: a plain average of
      `render.sharp_coverage` over the whole crop, so AD goes through every op: "generic";
   3. `scipy.optimize.least_squares` (trf, x_scale="jac", 2-point finite differences) on a
      NumPy port of the same model: ray–plane intersection and box (trapezoid) coverage per
@@ -51,11 +51,12 @@ import numpy as np
 import scipy.optimize
 
 import jaxblur  # noqa: F401  (float64)
-from jaxblur.fit import FitConfig, FitProblem, initial_params, residuals, solve
+from jaxblur.fit import FitConfig, FitProblem, initial_params, residuals
 from jaxblur.io import load_capture
 from jaxblur.metrics import path_error
-from jaxblur.pipeline import _multistart, default_workers, prepare_capture
+from jaxblur.prepare import prepare_capture
 from jaxblur.rotation import euler_to_matrix
+from jaxblur.search import SearchSettings, default_workers, fit_dots, solve
 from jaxblur.synth import synthesize
 
 # One path model, one LM solve, the lens held sharp (no PSF stage): the same problem for
@@ -67,7 +68,7 @@ _SCALE_R = 0.1  # rad per scaled unit, as in jaxblur.fit
 # ----------------------------------------------------------------------------- problems
 def canonical_problems(folder: Path, seed: int, blur: float, moments: int, n_targets: int):
     """Synthesise a capture; return its truth paths and (default, fixed-model) problems,
-    built by `pipeline.prepare_capture` exactly as `jaxblur fit` builds them."""
+    built by `prepare.prepare_capture` exactly as `jaxblur fit` builds them."""
     truth = synthesize(folder, seed=seed, blur_px=blur, moments=moments, n_targets=n_targets)
     cap = load_capture(folder)
     out, preps = {}, {}
@@ -269,22 +270,22 @@ def main(argv: list[str] | None = None) -> dict:
         }
 
     # The headline: what `jaxblur fit` runs for each dot, the default fit from its default
-    # starts (`pipeline._multistart`, steps summed over the starts and monocular fits),
+    # starts (`search.fit_dots`, steps summed over the starts and monocular fits),
     # the starts in `default_workers()` threads as `jaxblur fit` runs them; and the same
     # one start after another (workers=1), for the ratio.
     def pipeline_fit(k, workers=None):
         steps = []
 
-        def run(ps, degrees=None, best=None, **kw):
+        def run(ps, plan, best=None):
             best = [None] * len(ps) if best is None else best
-            out = [solve(p, degrees=degrees, best=b, **kw) for p, b in zip(ps, best, strict=True)]
+            out = [solve(p, plan=plan, best=b) for p, b in zip(ps, best, strict=True)]
             # A continued fit's steps include those of the fit it continued.
             steps.extend(
                 int(r.steps) - int(b.steps if b else 0) for r, b in zip(out, best, strict=True)
             )
             return out
 
-        (res,) = _multistart(prep, [k], run, workers=workers)
+        (res,) = fit_dots(prep, [k], run, SearchSettings(workers=workers))
         return dataclasses.replace(res, steps=sum(steps))
 
     _, first = _timed(pipeline_fit, 0)

@@ -17,12 +17,12 @@ drops to rounding.
 Part 2 (fit). The fitted path D (`FitResult.D`) as a function of the calibration: the left
 camera's fx and the stereo baseline ‖T‖ (T scaled along itself). The function
 calibration → D_fit rebuilds both crops' rays from the perturbed rig (`make_crop`),
-swaps them into the `fit.FitProblem` (`equinox.tree_at`) and calls `fit.solve`; its
+swaps them into the `fit.FitProblem` (`equinox.tree_at`) and calls `search.solve`; its
 derivative is `jax.jvp` through optimistix's implicit adjoint (the implicit function
 theorem at the optimum, `optx.ImplicitAdjoint`, the default), compared with central
 differences of re-solved fits (tight tolerances, so the solver's stopping error stays
 below the difference). The problem's data side (observed crops, noise weights, initial
-coefficients) is built once by `fit.prepare_problem`, which is NumPy-side and not
+coefficients) is built once by `prepare.prepare_problem`, which is NumPy-side and not
 traceable; only the model's geometry (the crops) depends on the calibration, and that is
 all the derivative needs.
 
@@ -35,6 +35,7 @@ all the derivative needs.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import tempfile
@@ -49,10 +50,12 @@ import numpy as np
 from jax.test_util import check_grads
 
 from jaxblur.camera import Camera
-from jaxblur.fit import FitConfig, prepare_problem, solve
+from jaxblur.fit import FitConfig
 from jaxblur.io import load_capture
+from jaxblur.prepare import prepare_problem, problem_sizes
 from jaxblur.render import DotTarget, Photometry, make_crop, render_smp, substeps_for
 from jaxblur.rotation import matrix_to_rodrigues, rodrigues_to_matrix
+from jaxblur.search import solve
 from jaxblur.synth import canonical_rig, synthesize
 
 
@@ -208,16 +211,20 @@ def fit_problem(folder: Path, blur: float, seed: int, config: FitConfig):
     )
     r0 = r_true + np.array([0.02, -0.02, 0.0])
     D0 = D_true + np.array([0.3, -0.2, 0.3])
-    problem, S = prepare_problem(
+    target = DotTarget(capture.radius_mm, capture.polarity)
+    # The sub-samples from the true path's blur, the patch and ring from the start's.
+    sizes = problem_sizes(rig, target, [D0], config)
+    sizes = dataclasses.replace(sizes, substeps=substeps_for(step))
+    problem = prepare_problem(
         rig,
         (capture.left, capture.right),
         (wl, wr),
-        DotTarget(capture.radius_mm, capture.polarity),
+        target,
         r0,
         D0,
         config,
+        sizes=sizes,
         levels=(0.0, float(2**capture.bit_depth - 1)),
-        substeps=substeps_for(step),
     )
     return rig, problem, (wl, wr), D_true
 

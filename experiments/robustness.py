@@ -47,7 +47,7 @@ from jaxtyping import Array, Float
 
 from jaxblur.io import load_capture
 from jaxblur.metrics import path_error
-from jaxblur.pipeline import fit_capture
+from jaxblur.pipeline import Settings, fit_capture
 from jaxblur.render import moment_times
 from jaxblur.rotation import euler_to_matrix, matrix_to_euler, rodrigues_to_matrix
 from jaxblur.synth import synthesize
@@ -180,7 +180,7 @@ VARIANTS: dict[str, dict] = {
     "psf0.7": {"psf_sigma_px": 0.7},
     "threedots": {"n_targets": 3},
 }
-# name: fit_capture() keywords other than the default (gain="auto"): the shot-noise captures
+# name: `Settings` fields other than the default (gain="auto"): the shot-noise captures
 # fitted at the background's σ alone, and with the camera's gain given.
 FIT_KW: dict[str, dict] = {"shot,none": {"gain": None}, "shot,given": {"gain": 0.05}}
 
@@ -193,9 +193,8 @@ def run_variant(name: str, seeds: list[int], blur: float) -> list[dict]:
             folder = Path(tmp) / "capture"
             kw = {"moments": 16, "n_targets": 1, **VARIANTS[name]}
             truth = synthesize(folder, seed=seed, blur_px=blur, **kw)
-            fitted, skipped = fit_capture(
-                load_capture(folder), progress=False, **FIT_KW.get(name, {})
-            )
+            settings = Settings(**FIT_KW.get(name, {}))
+            fitted, skipped = fit_capture(load_capture(folder), settings)
         if skipped or len(fitted) != len(truth["targets"]):
             print(
                 f"{name} seed {seed}: {len(fitted)} of {len(truth['targets'])} dots fitted, "

@@ -47,7 +47,7 @@ import numpy as np
 from jaxblur.fit import FitConfig
 from jaxblur.io import load_capture
 from jaxblur.metrics import blur_degree, path_error
-from jaxblur.pipeline import fit_capture
+from jaxblur.pipeline import Settings, fit_capture
 from jaxblur.synth import synthesize
 
 COLUMNS = (
@@ -106,14 +106,14 @@ def run_one(folder: Path, seed: int, blur: float, config: FitConfig, pmp: bool =
     truth = synthesize(folder, seed=seed, blur_px=blur, n_targets=1)
     capture = load_capture(folder)
     with _counting_compilations() as compiles:
-        fitted, skipped = fit_capture(capture, config, progress=False)
+        fitted, skipped = fit_capture(capture, Settings(fit=config))
     if not fitted:
         return {"seed": seed, "blur_px": blur, "fitted": False, "skipped": skipped}
     f = fitted[0]
     first_seconds = warm_seconds = float(f.seconds)
     if compiles:
         # Compiled: time the same fit again, warm (deterministic: the same result).
-        (again,), _ = fit_capture(capture, config, progress=False)
+        (again,), _ = fit_capture(capture, Settings(fit=config))
         if not np.array_equal(np.asarray(again.result.D), np.asarray(f.result.D)):
             raise RuntimeError(f"seed {seed}, {blur:g} px: a second fit differs from the first")
         warm_seconds = float(again.seconds)

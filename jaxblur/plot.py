@@ -22,15 +22,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import jax.numpy as jnp
 import numpy as np
 
+from .prepare import moment_step_px
 from .render import (
     PSF_RADIUS,
     DotTarget,
     Photometry,
     blurred_image,
-    make_crop,
+    make_ray_grid,
     pmp_image,
     substep_poses,
     substeps_for,
@@ -41,7 +41,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.figure import Figure
 
     from .io import Capture
-    from .pipeline import FittedTarget
+    from .result import FittedTarget
 
 __all__ = [
     "FitImages",
@@ -114,12 +114,12 @@ class FitImages:
     """One target's crops in both cameras (gray levels, (H, W) NumPy arrays).
 
     observed[c], model[c] for camera c = 0 (left), 1 (right); residual = observed − model;
-    windows[c] = (u0, v0, w, h) in the full image.
+    boxes[c] = (u0, v0, w, h), the crop in the full image.
     """
 
     observed: tuple[np.ndarray, np.ndarray]
     model: tuple[np.ndarray, np.ndarray]
-    windows: tuple[tuple[int, int, int, int], tuple[int, int, int, int]]
+    boxes: tuple[tuple[int, int, int, int], tuple[int, int, int, int]]
 
     @property
     def residual(self) -> tuple[np.ndarray, np.ndarray]:
@@ -129,16 +129,6 @@ class FitImages:
         """RMS of the residual over both crops (gray levels)."""
         r = np.concatenate([x.ravel() for x in self.residual])
         return float(np.sqrt(np.mean(r * r)))
-
-
-def _substeps(capture: Capture, D: np.ndarray) -> int:
-    """Sub-samples per moment for rendering at a path: ≤ 0.5 px between samples (the
-    rule the fit uses, `render.substeps_for`, applied to this path in both cameras)."""
-    step = 0.0
-    for cam in capture.rig.cameras:
-        uv = np.asarray(cam.project(jnp.asarray(D)))
-        step = max(step, float(np.max(np.linalg.norm(np.diff(uv, axis=0), axis=-1), initial=0)))
-    return substeps_for(step)
 
 
 def fit_images(
@@ -167,7 +157,7 @@ def fit_images(
         raise ValueError(f"`path={path!r}` must be 'fitted' or 'initial'")
     res = fitted.result
     r, D = (res.r, res.D) if path == "fitted" else (res.r0, res.D0)
-    S = int(substeps or _substeps(capture, np.asarray(D)))
+    S = int(substeps or substeps_for(moment_step_px(capture.rig, np.asarray(D))))
     if path == "fitted" and substeps is None:
         # The fit's own exposure integration: its path at its sub-sample times.
         r_sub, D_sub = res.r_sub, res.D_sub
@@ -178,8 +168,8 @@ def fit_images(
     obs, mod = [], []
     images = (capture.left, capture.right)
     for c, (cam, img) in enumerate(zip(capture.rig.cameras, images, strict=True)):
-        u0, v0, w, h = fitted.windows[c]
-        crop = make_crop(cam, u0, v0, w, h)
+        u0, v0, w, h = fitted.boxes[c]
+        crop = make_ray_grid(cam, u0, v0, w, h)
         ph = Photometry(*phot[c])  # background, contrast, PSF variance
         if model == "smp":
             m = blurred_image(crop, target, ph, r_sub, D_sub, psf_radius=PSF_RADIUS)
@@ -187,7 +177,7 @@ def fit_images(
             m = pmp_image(crop, cam, target, ph, r_sub, D_sub, psf_radius=PSF_RADIUS)
         obs.append(np.asarray(img[v0 : v0 + h, u0 : u0 + w], dtype=float))
         mod.append(np.asarray(m, dtype=float))
-    return FitImages(tuple(obs), tuple(mod), tuple(tuple(map(int, w)) for w in fitted.windows))
+    return FitImages(tuple(obs), tuple(mod), tuple(tuple(map(int, w)) for w in fitted.boxes))
 
 
 # ----------------------------------------------------------------------------- pieces
@@ -344,7 +334,7 @@ def plot_fit(
         res = f.result
         lim = max(float(np.max(np.abs(x))) for x in imgs.residual)
         for c in range(2):
-            u0, v0, _, _ = imgs.windows[c]
+            u0, v0, _, _ = imgs.boxes[c]
             vmax = max(float(imgs.observed[c].max()), float(imgs.model[c].max()))
             head = f"dot {f.id} {_CAMERAS[c]} @({u0},{v0})"
             _draw_image(grid[row, 3 * c], imgs.observed[c], f"{head}\nobserved", False, vmax)

@@ -19,7 +19,6 @@ then Gaussian read noise (optionally shot noise) and quantisation to 8 or 16 bit
 
 from __future__ import annotations
 
-import argparse
 import functools
 import math
 import os
@@ -54,7 +53,6 @@ __all__ = [
     "add_noise",
     "render_capture",
     "synthesize",
-    "add_cli_arguments",
 ]
 
 # Canonical scenario (DESIGN.md).
@@ -872,56 +870,3 @@ def synthesize(
         if tmp.exists():
             shutil.rmtree(tmp)
     return truth
-
-
-# ------------------------------------------------------------------------------------ CLI
-def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
-    """The arguments of `jaxblur synth OUT --seed S --blur B ...`."""
-    parser.add_argument("out", metavar="OUT", help="capture folder to write (created)")
-    parser.add_argument(
-        "--seed", type=int, required=True, help="random seed (rig jitter, paths, noise)"
-    )
-    parser.add_argument(
-        "--blur", type=float, required=True, help="image blur of each dot in the left image (px)"
-    )
-    parser.add_argument("--moments", type=int, default=16, help="moments N (default 16)")
-    parser.add_argument("--targets", type=int, default=1, help="number of dots (default 1)")
-    parser.add_argument(
-        "--bits", type=int, choices=(8, 16), default=8, help="bit depth (default 8)"
-    )
-    parser.add_argument("--polarity", choices=("bright", "dark"), default="bright")
-    parser.add_argument(
-        "--noise", type=float, default=2.0, help="read noise σ in 8-bit gray levels (default 2)"
-    )
-    parser.add_argument(
-        "--psf",
-        type=float,
-        default=0.0,
-        help="σ (px) of a Gaussian optical blur of the dots (default 0: none)",
-    )
-    parser.add_argument("--hints", action="store_true", help="write per-dot hints in capture.json")
-    parser.set_defaults(func=_run)
-
-
-def _run(args: argparse.Namespace) -> int:
-    truth = synthesize(
-        args.out,
-        seed=args.seed,
-        blur_px=args.blur,
-        moments=args.moments,
-        n_targets=args.targets,
-        bits=args.bits,
-        polarity=args.polarity,
-        noise_sigma=args.noise,
-        hints=args.hints,
-        psf_sigma_px=args.psf,
-    )
-    blurs = ", ".join(f"{t['blur_px']:.1f}" for t in truth["targets"])
-    print(f"wrote {args.out}/ ({', '.join(_CAPTURE_FILES)})")
-    print(
-        f"{len(truth['targets'])} {truth['polarity']} dot(s), blur {blurs} px, "
-        f"{truth['moments']} moments, {truth['bits']}-bit, noise σ {truth['noise_sigma']:g} "
-        "gray levels, "
-        f"seed {truth['seed']}{', hints' if args.hints else ''}"
-    )
-    return 0

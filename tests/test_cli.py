@@ -48,7 +48,17 @@ def test_fit_that_does_not_converge_is_not_passed_off(folder, tmp_path, capsys):
     capsys.readouterr()
     with pytest.warns(UserWarning, match="did not converge") as record:
         rc = cli.main(
-            ["fit", str(folder), "--out", str(out), "--max-steps", "2", "--starts", "1", "--quiet"]
+            [
+                "fit",
+                str(folder),
+                "--out",
+                str(out),
+                "--max-steps",
+                "2",
+                "--starts",
+                "ends",
+                "--quiet",
+            ]
         )
     assert rc == 1
     assert len([w for w in record if "did not converge" in str(w.message)]) == 2

@@ -85,8 +85,9 @@ def test_gradcheck_quick_renderer(tmp_path, capsys):
 def test_robustness_tumbling_dot_is_fitted_from_its_reversed_tilt():
     """experiments/robustness.py's "tumble" seed 1 (a path family the synth does not draw,
     `OffPath`: the normal tilted 0.5 rad and turning 0.3 rad about a tilted axis): the
-    default fit went 0.36 mm off (8.8× its bound) in the basin of the reversed tilt until
-    `pipeline.TILT_REVERSAL_RAD`; now 0.041 mm, 1.6× the bound, as the fit from the truth."""
+    fit without the tilt reversal (`SearchSettings.tilt_reversal_rad`) went 0.36 mm off
+    (8.8× its bound) in the basin of the reversed tilt; with it, 0.041 mm, 1.6× the
+    bound, as the fit from the truth."""
     rob = _load("robustness")
     (row,) = rob.run_variant("tumble", [1], 10.0)
     assert row["converged"] and row["error_mm"] < 2.5 * row["crlb_mm"], row
@@ -97,9 +98,9 @@ def test_robustness_full_turn_is_fitted_from_a_loop_start(blur, seed):
     """experiments/robustness.py's "fullturn" captures (arcs of 290–360°) that the fit
     from the straight starts left in a back-and-forth path at degree 6: at 10 px seed 2
     (305°, seen nearly edge-on: a flat ring 10 × 3 px) 1.69 mm off, 22× its bound, its
-    streak misfit 3.1 (`fit.streak_misfit`); at 3 px seed 3, 0.53 mm, 6×, misfit 1.07.
-    Raced from the loop starts (`pipeline.LOOP_MISFIT`): 0.011 and 0.045 mm, the arc, as
-    the fits from the truth."""
+    streak misfit 3.1 (`diagnostics.streak_misfit`); at 3 px seed 3, 0.53 mm, 6×, misfit
+    1.07. Raced from the loop starts (`SearchSettings.loop_misfit`): 0.011 and 0.045 mm,
+    the arc, as the fits from the truth."""
     rob = _load("robustness")
     (row,) = rob.run_variant("fullturn", [seed], blur)
     assert row["converged"] and row["model"] == "arc", row

@@ -24,25 +24,25 @@ from pathlib import Path
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
 import pytest
 
-from jaxblur import fit, synth
+from jaxblur import fit, relax, synth
+from jaxblur.diagnostics import shot_gain
 from jaxblur.fit import (
     FitConfig,
     FitProblem,
     FitResult,
     initial_params,
-    monocular,
     residuals,
-    shot_gain,
-    solve,
     stack_problems,
 )
 from jaxblur.io import Capture, load_capture
 from jaxblur.metrics import path_error
-from jaxblur.pipeline import prepare_capture
+from jaxblur.prepare import monocular, prepare_capture
 from jaxblur.render import PSF_RADIUS, mean_coverage, psf_blur
+from jaxblur.search import Plan, SearchSettings, solve
 
 SEED, BLUR, MOMENTS, N_TARGETS = 1, 6.0, 8, 2
 # Measured (seed 1, 2 CPU cores): path errors 0.022 and 0.012 mm (the arc; the best
@@ -55,8 +55,8 @@ INITIAL_FACTOR = 5.0
 def capture_problems(
     capture: Capture, config: FitConfig, moments: int
 ) -> tuple[list[FitProblem], list[np.ndarray]]:
-    """Problems for every dot of `capture`, built by `pipeline.prepare_capture` (one crop
-    size, substep count and window for all: one compiled fit), and each dot's left-image
+    """Problems for every dot of `capture`, built by `prepare.prepare_capture` (one crop
+    size, substep count and patch for all: one compiled fit), and each dot's left-image
     centroid (to pair fits with truth)."""
     prep = prepare_capture(capture, config, moments=moments)
     return prep.problems, [np.asarray(t.left.centroid) for t in prep.targets]
@@ -77,7 +77,7 @@ _SHARDED_CHILD = textwrap.dedent(
     import jax
     import numpy as np
     import jaxblur  # noqa: F401  (float64)
-    from jaxblur.fit import fit_batch
+    from jaxblur.search import fit_batch
 
     assert jax.device_count() == 2, jax.devices()
     with open(sys.argv[1], "rb") as f:
@@ -162,7 +162,7 @@ def test_the_arc_is_kept_on_helical_truth(scene, fits):
     _, problems, true_paths, _, _ = scene
     assert all(int(r.degree) == -1 for r in fits), [int(r.degree) for r in fits]
     err = [path_error(np.asarray(r.D), Dt) for r, Dt in zip(fits, true_paths, strict=True)]
-    poly = [solve(p, arc=False) for p in problems]
+    poly = [solve(p, plan=Plan(arc=False)) for p in problems]
     assert all(int(r.degree) >= 2 for r in poly)
     err_poly = [path_error(np.asarray(r.D), Dt) for r, Dt in zip(poly, true_paths, strict=True)]
     # Measured (seed 1): arc 0.022 / 0.012 mm, best polynomial 0.027 / 0.015 mm.
@@ -187,13 +187,13 @@ def test_uncertainty_is_consistent(fits):
 
 
 def test_uncertainty_false_skips_only_the_uncertainty(scene, fits):
-    """`solve(uncertainty=False)` (the pipeline's monocular and race fits) is the same fit
+    """`Plan(uncertainty=False)` (the search's monocular and race fits) is the same fit
     with D_cov, D_sd and crlb_mm left NaN, and without the kept fit's PSF stage: the same
     as `FitConfig(psf="none")` (which shares the compiled fit), and no better in AIC than
     the default (the PSF stage keeps only what lowers it, and runs only where it is
-    predicted to, `fit.PSF_GAIN`)."""
+    predicted to, `SearchSettings.psf_gain`)."""
     _, problems, _, _, _ = scene
-    bare = solve(problems[0], uncertainty=False)
+    bare = solve(problems[0], plan=Plan(uncertainty=False))
     sharp = solve(problems[0], FitConfig(psf="none"))
     np.testing.assert_allclose(np.asarray(bare.D), np.asarray(sharp.D), atol=1e-12, rtol=0)
     assert int(bare.steps) == int(sharp.steps) and float(bare.aic) == float(sharp.aic)
@@ -202,12 +202,12 @@ def test_uncertainty_false_skips_only_the_uncertainty(scene, fits):
     assert np.all(np.isnan(np.asarray(bare.D_cov)))
 
 
-def test_psf_gain_predicts_the_psf_stage(scene, monkeypatch):
+def test_psf_score_predicts_the_psf_stage(scene):
     """The χ² that freeing the PSF gains, predicted from the bound's Jacobian at the fit
-    held sharp (`fit._psf_gain`), equals what the PSF stage then gains, to second order:
+    held sharp (`fit.psf_score`), equals what the PSF stage then gains, to second order:
     on the scene's first dot with its crops blurred by a PSF of 0.15 px² (measured: 731
     predicted, 736 gained) and on its own crops (5.32 and 5.30). The default fit runs the
-    stage only where the prediction exceeds `fit.PSF_GAIN`."""
+    stage only where the prediction exceeds `SearchSettings.psf_gain`."""
     _, problems, _, _, _ = scene
     prob = problems[0]
     blurred = dataclasses.replace(
@@ -221,23 +221,21 @@ def test_psf_gain_predicts_the_psf_stage(scene, monkeypatch):
     for p in (blurred, prob):
         held = solve(p, FitConfig(psf="none"))
         freed = solve(p, FitConfig(psf="fit"))
-        if int(held.degree) < 0:  # the arc kept: its problem, as `fit._as_arc` builds it
+        if int(held.degree) < 0:  # the arc kept: its problem, as the search builds it
             arc = dataclasses.replace(p.path, kind="arc")
-            pin = fit._layout_pins(arc, p.cD0.shape[0], p.cr0.shape[0])
-            kept = dataclasses.replace(p, path=arc, pin=fit._with_phot_pins(pin, p))
+            pin = fit.layout_pins(arc, p.cD0.shape[0], p.cr0.shape[0])
+            kept = dataclasses.replace(p, path=arc, pin=fit.with_photometry_pins(pin, p))
         else:
-            kept = dataclasses.replace(p, pin=fit._pin_vector(p, held.degree))
-        _, gain = fit._bound_jit(fit._without_offsets(kept), held)
+            kept = dataclasses.replace(p, pin=fit.degree_pins(p, held.degree))
+        _, gain = fit.bound(fit.without_offsets(kept), held)
         gained = float(held.chi2 - freed.chi2)
         assert abs(float(gain) - gained) < 0.5 + 0.05 * gained, (float(gain), gained)
         gains.append(float(gain))
     assert gains[0] > 100.0 and gains[1] < 20.0, gains
     sharp = held  # the loop's last: the own crops' fit, held sharp
-    monkeypatch.setattr(fit, "PSF_GAIN", gains[1] + 1.0)
-    skipped = solve(prob)
+    skipped = solve(prob, search=SearchSettings(psf_gain=gains[1] + 1.0))
     assert int(skipped.steps) == int(sharp.steps) and float(skipped.aic) == float(sharp.aic)
-    monkeypatch.setattr(fit, "PSF_GAIN", gains[1] - 1.0)
-    assert int(solve(prob).steps) > int(sharp.steps)
+    assert int(solve(prob, search=SearchSettings(psf_gain=gains[1] - 1.0)).steps) > int(sharp.steps)
 
 
 def test_jaxopt_agrees_with_optimistix(scene, fits):
@@ -248,9 +246,22 @@ def test_jaxopt_agrees_with_optimistix(scene, fits):
     assert diff <= 1e-3, f"jaxopt and optimistix differ by {diff:.2e} mm"
 
 
+def test_relaxation_solves_lms_step_as_cholesky_does(scene):
+    """LM's damped step by the paper's relaxation method: SSOR on the step's normal
+    equations (`lineax.Normal(relax.SSOR(...))`, `FitConfig(linear_solver=)`) gives the
+    path that Cholesky gives, to 1e-6 mm (one stage, degree 2: one more compilation)."""
+    _, problems, _, _, _ = scene
+    one = Plan(degrees=(2,), arc=False, uncertainty=False)
+    chol = solve(problems[0], plan=one)
+    ssor = lx.Normal(relax.SSOR(omega=1.2, max_steps=20000, rtol=1e-14))
+    relaxed = solve(problems[0], FitConfig(linear_solver=ssor), plan=one)
+    assert bool(relaxed.converged) and int(relaxed.steps) == int(chol.steps)
+    np.testing.assert_allclose(np.asarray(relaxed.D), np.asarray(chol.D), rtol=0, atol=1e-6)
+
+
 def test_non_convergence_is_reported(scene, fits):
-    """A fit stopped by its step limit, the config's (compiled) or the problem's own
-    (`solve(max_steps=)`, data), says so and is not passed off as the full fit."""
+    """A fit stopped by its step limit, the config's (compiled) or the plan's own
+    (`Plan(max_steps=)`, data), says so and is not passed off as the full fit."""
     _, problems, _, _, _ = scene
     res = solve(problems[1], FitConfig(max_steps=2))
     # Every stage stopped at 2 steps, short of the full fit's; the path may well be near
@@ -258,28 +269,34 @@ def test_non_convergence_is_reported(scene, fits):
     assert not bool(res.converged) and int(res.steps) < int(fits[1].steps)
     # The dynamic limit, on one stage (degree 2): at most 2 steps, not converged; with a
     # limit it does not reach, the same fit as without one.
-    capped = solve(problems[1], degrees=[2], arc=False, uncertainty=False, max_steps=2)
+    one = Plan(degrees=(2,), arc=False, uncertainty=False)
+    capped = solve(problems[1], plan=dataclasses.replace(one, max_steps=2))
     assert int(capped.steps) <= 2 and not bool(capped.converged)
-    free = solve(problems[1], degrees=[2], arc=False, uncertainty=False)
+    free = solve(problems[1], plan=one)
     assert bool(free.converged) and int(free.steps) > 2
-    roomy = solve(problems[1], degrees=[2], arc=False, uncertainty=False, max_steps=99)
+    roomy = solve(problems[1], plan=dataclasses.replace(one, max_steps=99))
     assert bool(roomy.converged) and int(roomy.steps) == int(free.steps)
     np.testing.assert_array_equal(np.asarray(roomy.D), np.asarray(free.D))
 
 
-def test_stall_threshold_is_a_keyword_of_solve(scene):
-    """`solve(stall_chi2=)` is the problem's `stall_chi2` replaced (no recompilation):
-    the same fit as the replaced problem's; a threshold above any step's gain stops at
-    the first accepted step, one below the default runs longer."""
+def test_stall_threshold_is_data_of_the_stopping_rule(scene):
+    """`Plan(stall_chi2=)` sets the threshold of the solver's stall rule (`fit.StallStop`,
+    data: no recompilation): the same fit as one stage run with that `fit.Stopping`; a
+    threshold above any step's gain stops at the first accepted step, one below the
+    default runs longer."""
     _, problems, _, _, _ = scene
-    kw = dict(degrees=[2], arc=False, uncertainty=False)
+    one = Plan(degrees=(2,), arc=False, uncertainty=False)
     p = problems[1]
-    default = solve(p, **kw)
-    loose = solve(p, stall_chi2=1e12, **kw)
+    default = solve(p, plan=one)
+    loose = solve(p, plan=dataclasses.replace(one, stall_chi2=1e12))
     assert int(loose.steps) == 1 and bool(loose.converged)
-    replaced = dataclasses.replace(p, stall_chi2=jnp.full_like(p.stall_chi2, 1e12))
-    np.testing.assert_array_equal(np.asarray(solve(replaced, **kw).D), np.asarray(loose.D))
-    tight = solve(p, stall_chi2=1e-9, **kw)
+    stage = fit.fit_stage(
+        fit.without_offsets(dataclasses.replace(p, pin=fit.degree_pins(p, 2))),
+        FitConfig(),
+        fit.Stopping.of(1e12),
+    )
+    np.testing.assert_array_equal(np.asarray(stage.D), np.asarray(loose.D))
+    tight = solve(p, plan=dataclasses.replace(one, stall_chi2=1e-9))
     assert int(tight.steps) > int(default.steps) > 1
 
 
@@ -310,7 +327,7 @@ def test_shot_gain_reads_the_noise_off_the_residuals(scene, fits):
 
 def test_monocular_fit_finds_the_view_path(scene):
     """One camera's crop alone fixes the dot's image path in that camera (the start that
-    `pipeline` builds from each view): the path projected into that camera matches the
+    `search` builds from each view): the path projected into that camera matches the
     truth's projection, the other crop has no weight, and the depth prior holds the
     depth, which one view cannot see, near the start instead of letting it wander."""
     _, problems, true_paths, _, rig = scene
@@ -333,7 +350,7 @@ def test_monocular_fit_finds_the_view_path(scene):
 
 def test_residual_jacobian_equals_plain_ad(scene):
     """The residuals' Jacobian that LM uses (a dense per-camera matrix assembled from the
-    renderer's per-sample blocks, `fit._camera_image`) equals plain forward-mode AD of the
+    renderer's per-sample blocks by the image's custom_jvp in `fit`) equals plain AD of the
     whole image (`jacobian="generic"`) with respect to the parameters, for the stereo and
     a monocular problem, with both cameras' PSF at 0.3 px² (its blur of the coverage's
     columns and its own column), and so does the derivative with respect to the problem's
@@ -379,14 +396,14 @@ def test_stack_problems_refuses_mismatched_shapes(scene):
         stack_problems([problems[0], other])
 
 
-def test_capture_problems_share_one_window_and_stack(scene):
-    # The pipeline gives every dot the same static sizes, so they share one compiled fit
-    # and stack for fit_batch; a problem with another window is refused by name.
+def test_capture_problems_share_one_patch_and_stack(scene):
+    # `prepare` gives every dot the same static sizes, so they share one compiled fit
+    # and stack for fit_batch; a problem with another patch is refused by name.
     _, problems, _, _, _ = scene
-    wins = {c.window for p in problems for c in p.crops}
-    assert len(wins) == 1, wins
+    patches = {c.patch for p in problems for c in p.crops}
+    assert len(patches) == 1, patches
     stack_problems(problems)
-    crops = tuple(c.with_window((c.window or 48) - 4) for c in problems[1].crops)
+    crops = tuple(c.with_patch((c.patch or 48) - 4) for c in problems[1].crops)
     with pytest.raises(ValueError, match="problem 1 differs"):
         stack_problems([problems[0], dataclasses.replace(problems[1], crops=crops)])
 

@@ -20,20 +20,16 @@ import numpy as np
 import pytest
 
 import jaxblur
-from jaxblur import pipeline, synth
+from jaxblur import prepare, synth
 from jaxblur.detect import DetectionError
-from jaxblur.fit import FitConfig, monocular, prepare_problem, solve
+from jaxblur.fit import FitConfig
 from jaxblur.io import load_capture, write_capture, write_result
 from jaxblur.metrics import path_error
-from jaxblur.pipeline import (
-    MISFIT_RMS,
-    _multistart,
-    fit_capture,
-    loop_starts,
-    prepare_capture,
-    result_dict,
-)
+from jaxblur.pipeline import Settings, fit_capture
+from jaxblur.prepare import monocular, prepare_capture, prepare_problem
 from jaxblur.render import DotTarget
+from jaxblur.result import result_dict
+from jaxblur.search import SearchSettings, fit_dots, loop_starts, one_by_one, solve
 
 SEED, BLUR, MOMENTS, N_TARGETS = 1, 6.0, 8, 2
 CRLB_FACTOR = 3.0  # see test_fit.py: measured 1.2–1.3× on this scene
@@ -55,7 +51,7 @@ def run(tmp_path_factory):
     folder = tmp / "cap"
     truth = synth.synthesize(folder, seed=SEED, blur_px=BLUR, moments=MOMENTS, n_targets=N_TARGETS)
     capture = load_capture(folder)
-    fitted, skipped = fit_capture(capture, progress=False)
+    fitted, skipped = fit_capture(capture)
     out = tmp / "out" / "result.json"
     write_result(out, result_dict(capture, fitted, skipped))
     return folder, truth, capture, fitted, skipped, out
@@ -172,7 +168,7 @@ def hard(run, tmp_path_factory):
     # One start a dot (the four-start default is exercised by `run`): these tests are about
     # what is masked and skipped, not which basin the fit finds.
     with pytest.warns(UserWarning, match="touches the image border: skipped"):
-        fitted, skipped = fit_capture(capture, progress=False, starts=1)
+        fitted, skipped = fit_capture(capture, Settings(search=SearchSettings(starts="ends")))
     return truth, capture, fitted, skipped
 
 
@@ -190,12 +186,12 @@ def test_saturated_pixels_are_masked(hard):
     _, capture, fitted, _ = hard
     for f in fitted:
         assert "saturated" in f.target.flags
-        (u0, v0, w, h), _ = f.windows
+        (u0, v0, w, h), _ = f.boxes
         crop = capture.left[v0 : v0 + h, u0 : u0 + w]
-        problem, _ = prepare_problem(
+        problem = prepare_problem(
             capture.rig,
             (capture.left, capture.right),
-            f.windows,
+            f.boxes,
             DotTarget(capture.radius_mm),
             np.asarray(f.result.r0),
             np.asarray(f.result.D0),
@@ -220,10 +216,11 @@ def test_saturated_dots_are_still_fitted(hard):
         assert float(f.result.residual_rms) <= 1.3 * float(f.result.noise_sigma)
 
 
-def test_starts_must_be_one_two_or_four(run):
-    _, _, capture, _, _, _ = run
-    with pytest.raises(ValueError, match="starts=3"):
-        fit_capture(capture, progress=False, starts=3)
+def test_starts_are_named_strategies():
+    with pytest.raises(ValueError, match="starts=4"):
+        SearchSettings(starts=4)
+    with pytest.raises(ValueError, match="starts='stereo'"):
+        SearchSettings(starts="stereo")
 
 
 def test_shot_noise_is_found_and_weighted(run):
@@ -236,9 +233,8 @@ def test_shot_noise_is_found_and_weighted(run):
     one that assumed σ everywhere. On Gaussian noise (the fixture) "auto" keeps σ."""
     _, truth, capture, fitted, _, _ = run
     assert all(f.gain is None for f in fitted)  # the fixture's default fit: no gain found
-    assert all(
-        float(f.result.residual_rms) <= MISFIT_RMS * float(f.result.noise_sigma) for f in fitted
-    )
+    misfit = Settings().misfit_rms
+    assert all(float(f.result.residual_rms) <= misfit * float(f.result.noise_sigma) for f in fitted)
     rng = np.random.default_rng(0)
 
     def shot(img):
@@ -247,11 +243,11 @@ def test_shot_noise_is_found_and_weighted(run):
 
     noisy = dataclasses.replace(capture, left=shot(capture.left), right=shot(capture.right))
     with pytest.warns(UserWarning, match=r"residual RMS .*× the background noise σ"):
-        blind, _ = fit_capture(noisy, progress=False, gain=None)
+        blind, _ = fit_capture(noisy, Settings(gain=None))
     # Measured: bounds 1.3× and 1.95× the blind ones; errors 0.053 / 0.059 mm blind,
     # 0.029 / 0.042 mm with the gain given.
     for gain in (0.2, "auto"):
-        aware, _ = fit_capture(noisy, progress=False, gain=gain)
+        aware, _ = fit_capture(noisy, Settings(gain=gain))
         for a, b in zip(aware, blind, strict=True):
             assert a.gain == pytest.approx(0.2, rel=0.25), a.gain
             assert float(a.result.residual_rms) <= 1.05 * float(a.result.noise_sigma)
@@ -260,7 +256,7 @@ def test_shot_noise_is_found_and_weighted(run):
             assert err <= 2.0 * float(a.result.crlb_mm), (gain, err, float(a.result.crlb_mm))
     for bad in (-1.0, "bogus"):
         with pytest.raises(ValueError, match=f"gain={bad!r}"):
-            fit_capture(noisy, progress=False, gain=bad)
+            fit_capture(noisy, Settings(gain=bad))
 
 
 def test_the_optics_blur_is_found_and_fitted(run, tmp_path):
@@ -277,10 +273,10 @@ def test_the_optics_blur_is_found_and_fitted(run, tmp_path):
         folder, seed=SEED, blur_px=BLUR, moments=MOMENTS, n_targets=N_TARGETS, psf_sigma_px=0.7
     )
     capture = load_capture(folder)
-    blurred, _ = fit_capture(capture, progress=False)
+    blurred, _ = fit_capture(capture)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # held sharp, a fit may not converge: not the point
-        sharp, _ = fit_capture(capture, FitConfig(psf="none"), progress=False)
+        sharp, _ = fit_capture(capture, Settings(fit=FitConfig(psf="none")))
     assert len(blurred) == len(sharp) == N_TARGETS
     for f, g in zip(blurred, sharp, strict=True):
         v = np.asarray(f.result.photometry)[:, 2]
@@ -292,10 +288,9 @@ def test_the_optics_blur_is_found_and_fitted(run, tmp_path):
         assert _nearest_error(np.asarray(g.result.D), _true_paths(truth)) > 4.0 * err
 
 
-def test_workers_must_be_positive(run):
-    _, _, capture, _, _, _ = run
+def test_workers_must_be_positive():
     with pytest.raises(ValueError, match="workers=0"):
-        fit_capture(capture, progress=False, workers=0)
+        SearchSettings(workers=0)
 
 
 def test_starts_in_threads_fit_as_one_after_another(run):
@@ -304,13 +299,9 @@ def test_starts_in_threads_fit_as_one_after_another(run):
     functions, never state."""
     _, _, capture, _, _, _ = run
     prep = prepare_capture(capture)
-
-    def run_fits(ps, degrees=None, best=None, **kw):
-        best = [None] * len(ps) if best is None else best
-        return [solve(p, degrees=degrees, best=b, **kw) for p, b in zip(ps, best, strict=True)]
-
-    (one,) = _multistart(prep, [0], run_fits, workers=1)
-    (two,) = _multistart(prep, [0], run_fits, workers=2)
+    run_fits = one_by_one(FitConfig(), SearchSettings())
+    (one,) = fit_dots(prep, [0], run_fits, SearchSettings(workers=1))
+    (two,) = fit_dots(prep, [0], run_fits, SearchSettings(workers=2))
     for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(two), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
@@ -342,7 +333,7 @@ def test_a_dot_without_a_start_is_skipped_and_listed(run, monkeypatch):
     """A dot whose straight start cannot be built (`detect.initial_path` raises) is
     skipped with a warning naming it and listed; the capture's other dot is prepared."""
     _, _, capture, _, _, _ = run
-    real = pipeline.initial_path
+    real = prepare.initial_path
     calls = []
 
     def second_fails(rig, left, right, *args, **kw):
@@ -351,7 +342,7 @@ def test_a_dot_without_a_start_is_skipped_and_listed(run, monkeypatch):
             raise DetectionError("the blob centres triangulate behind a camera")
         return real(rig, left, right, *args, **kw)
 
-    monkeypatch.setattr(pipeline, "initial_path", second_fails)
+    monkeypatch.setattr(prepare, "initial_path", second_fails)
     with pytest.warns(UserWarning, match="no initial path"):
         prep = prepare_capture(capture)
     assert len(prep.targets) == 1 and len(prep.problems) == 1
@@ -368,32 +359,33 @@ def test_no_dot_found_names_the_image(run, tmp_path):
     blank = np.clip(np.rint(20.0 + 2.0 * rng.standard_normal((1080, 1920))), 0, 255)
     cv2.imwrite(str(folder / "left.png"), blank.astype(np.uint8))
     with pytest.raises(DetectionError, match=r"no bright dot found in .*left\.png"):
-        fit_capture(load_capture(folder), progress=False)
+        fit_capture(load_capture(folder))
 
 
 def _race_log(prep, sabotage: bool):
-    """`_multistart` on dot 0 with `solve`, logging the problems each race fit started from;
+    """`fit_dots` on dot 0 with `solve`, logging the problems each race fit started from;
     with `sabotage`, the view starts' race fits are reported at 10 σ (as if both had gone
     astray)."""
     raced = []
 
-    def run(ps, degrees=None, best=None, **kw):
+    def run(ps, plan, best=None):
         best = [None] * len(ps) if best is None else best
-        out = [solve(p, degrees=degrees, best=b, **kw) for p, b in zip(ps, best, strict=True)]
+        out = [solve(p, plan=plan, best=b) for p, b in zip(ps, best, strict=True)]
         # A race fit: the lowest degree, stereo (a monocular fit has its depth prior).
-        if degrees == [2] and kw.get("arc") is False and float(ps[0].depth_weight) == 0.0:
+        race = plan.degrees == (2,) and plan.arc is False
+        if race and float(ps[0].depth_weight) == 0.0:
             raced.extend(ps)
             if sabotage and len(raced) <= 2:
                 out = [dataclasses.replace(r, residual_rms=10.0 * r.noise_sigma) for r in out]
         return out
 
-    (res,) = _multistart(prep, [0], run)
+    (res,) = fit_dots(prep, [0], run)
     return res, raced
 
 
 def test_stereo_starts_are_raced_only_when_no_view_start_fits(run):
     """Default starts: the two view starts; the streak-end and constant-depth starts join
-    the race only for a dot whose view starts both fit badly (`FALLBACK_RMS`)."""
+    the race only for a dot whose view starts both fit badly (`SearchSettings.fallback_rms`)."""
     _, _, capture, _, _, _ = run
     prep = prepare_capture(capture)
     res, raced = _race_log(prep, sabotage=False)
@@ -411,12 +403,12 @@ def test_stereo_starts_are_raced_only_when_no_view_start_fits(run):
 def test_view_starts_find_the_basin_a_straight_start_misses(tmp_path):
     """A 3 px streak of a tilted dot (seed 4): the streak-end start alone ends in a wrong
     minimum (measured: 0.61 mm off, residual RMS 3.08 against σ = 2, yet "converged"); the
-    default monocular-view starts find the right one (four starts, last landing: 0.053 mm,
-    1.06× the Cramér–Rao prediction, RMS 2.01). Held: within 2× the bound and residuals at
-    the noise level."""
+    default monocular-view starts find the right one (measured with all four starts: 0.053
+    mm, 1.06× the Cramér–Rao prediction, RMS 2.01). Held: within 2× the bound and
+    residuals at the noise level."""
     truth = synth.synthesize(tmp_path / "cap", seed=4, blur_px=3.0, n_targets=1)
     capture = load_capture(tmp_path / "cap")
-    fitted, _ = fit_capture(capture, progress=False)
+    fitted, _ = fit_capture(capture)
     (f,) = fitted
     err = path_error(np.asarray(f.result.D), _true_paths(truth)[0])
     assert bool(f.result.converged)

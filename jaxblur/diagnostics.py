@@ -1,0 +1,87 @@
+"""What a fit's residuals say beyond χ²: signal-dependent noise and an unexplained streak.
+
+Both compare the observed crops with the model image of a fit (`FitResult`: its
+sub-sample path and photometry, whatever path model it kept) on a problem's crops.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .fit import FitProblem, FitResult, coverage
+from .render import PSF_RADIUS, Photometry
+
+__all__ = ["model_images", "shot_gain", "streak_misfit"]
+
+
+def model_images(problem: FitProblem, result: FitResult):
+    """(camera, model image, weighted-pixel mask) of each camera with weighted pixels: the
+    model of the fit `result` (its sub-sample path and photometry, whatever path model it
+    kept) on `problem`'s crops."""
+    for c in range(2):
+        keep = np.asarray(problem.weight[c]) > 0
+        if not np.any(keep):
+            continue
+        cov = coverage(problem.crops[c], problem.target, result.r_sub, result.D_sub)
+        yield c, np.asarray(Photometry(*result.photometry[c]).apply(cov, PSF_RADIUS)), keep
+
+
+def shot_gain(problem: FitProblem, result: FitResult) -> tuple[float, float]:
+    """How the residuals' variance grows with the signal: (gain, its standard error).
+
+    The weighted least-squares line var(o − m) = v₀ + gain · (m − b) through the squared
+    residuals of both crops' weighted pixels, m the model image of the fit `result` (its
+    sub-sample path and photometry, whatever path model it kept), b each camera's fitted
+    background. Where the signal-dependent part of the noise is shot noise, gain
+    estimates the camera's gray levels per electron (`prepare.prepare_problem(gain=)`); ≈ 0 where
+    every pixel has the same noise. `problem` is any problem on the same crops (the
+    result's own, or its start's). (0, inf) where no weighted pixel carries signal
+    (nothing to tell the gain by).
+    """
+    xs, ys = [], []
+    for c, m, keep in model_images(problem, result):
+        b = float(result.photometry[c, 0])
+        xs.append((m - b)[keep])
+        ys.append((np.asarray(problem.observed[c]) - m)[keep] ** 2)
+    x = np.concatenate(xs) if xs else np.zeros(0)
+    if x.size < 3 or np.ptp(x) <= 0.0:
+        return 0.0, float("inf")
+    y = np.concatenate(ys)
+    X = np.stack([np.ones_like(x), x], axis=1)
+    # Weighted least squares: a squared Gaussian residual of variance v has variance 2v²,
+    # so the squares on the dot (large v) are the noisy ones; plain least squares there
+    # understates the error (measured: a known gain 0.05 read as 0.058 ± 0.002). Weights
+    # from the line of the previous pass, twice; the covariance is scaled up by the
+    # weighted residuals' spread where it exceeds the Gaussian 2v² (quantised data).
+    coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+    for _ in range(2):
+        v = np.maximum(X @ coef, 1e-3 * max(float(np.mean(y)), 1e-12))
+        omega = 1.0 / (2.0 * v**2)
+        A = np.linalg.inv(X.T @ (omega[:, None] * X))
+        coef = A @ (X.T @ (omega * y))
+    e = y - X @ coef
+    spread = float(np.sum(omega * e**2)) / max(len(y) - 2, 1)
+    return float(coef[1]), float(np.sqrt(A[1, 1] * max(spread, 1.0)))
+
+
+def streak_misfit(problem: FitProblem, result: FitResult) -> float:
+    """χ² per pixel of the whitened residuals on the dot's streak: the weighted pixels
+    where the fit's model image (`result` on `problem`'s crops, as in `shot_gain`)
+    differs from its background by more than 2 % of the contrast, and the 2 pixels
+    around them (where a misplaced model leaves the data's own streak).
+
+    ≈ 1 where the model explains the streak to the noise. The crop's residual RMS says
+    the same diluted by the background pixels around the streak, and it is read against a
+    σ that is itself estimated from the crop's border (a few % error): a fit in a wrong
+    basin shows here first (`search.SearchSettings.loop_misfit`). NaN where no pixel carries signal.
+    """
+    chi2, n = 0.0, 0
+    for c, m, keep in model_images(problem, result):
+        b, a = (float(x) for x in result.photometry[c, :2])
+        dot = (np.abs(m - b) > 0.02 * abs(a)).astype(np.uint8)
+        near = cv2.dilate(dot, np.ones((5, 5), np.uint8)).astype(bool) & keep
+        w = np.asarray(problem.weight[c])[near]
+        chi2 += float(np.sum(((np.asarray(problem.observed[c])[near] - m[near]) * w) ** 2))
+        n += int(near.sum())
+    return chi2 / n if n else float("nan")

@@ -1,0 +1,567 @@
+"""The per-dot search: which starts, which stages, which fit is kept.
+
+A dot's fit is a sequence of LM stages (`jaxblur.fit.fit_stage`) chosen here:
+
+- `solve` / `fit_batch` — the staged fit of one problem (or a stacked batch): the
+  candidate polynomial degrees in turn, each warm-started from the last, while the AIC
+  falls; then the elliptic arc from the best polynomial; the kept model's bound and, where
+  that bound predicts a gain, its PSF stage.
+- `fit_dots` — a dot from several starts: each view's monocular fit put at constant depth,
+  the streak-end start and its constant-depth variant (`SearchSettings.starts`), raced at
+  the lowest degree; the winner goes on through the higher degrees and the arc; a fit
+  whose tilt turns is fitted again with the tilt reversed; one that leaves its streak
+  unexplained is raced again from closed-loop starts.
+
+Every threshold is a field of `SearchSettings`; what one call of the staged fit does is a
+`Plan`. docs/design/search.md gives the reasons and the measurements behind the defaults.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Float
+
+from .diagnostics import streak_misfit
+from .fit import (
+    FitConfig,
+    FitProblem,
+    FitResult,
+    Stopping,
+    bound,
+    bound_batch,
+    degree_pins,
+    fit_stage,
+    fit_stage_batch,
+    layout_pins,
+    pad_batch,
+    psf_pins,
+    select,
+    shard,
+    stack_problems,
+    unpack,
+    warm_start,
+    with_photometry_pins,
+    without_offsets,
+)
+from .path import ARC_ROWS
+from .prepare import PreparedCapture, monocular, view_start
+from .render import moment_times
+
+__all__ = [
+    "SearchSettings",
+    "Plan",
+    "Runner",
+    "solve",
+    "fit_batch",
+    "one_by_one",
+    "as_batch",
+    "fit_dots",
+    "loop_starts",
+    "default_workers",
+]
+
+# A dot's starts by strategy (`SearchSettings.starts`).
+STARTS = {
+    "views": ("left", "right"),
+    "ends": ("ends",),
+    "all": ("ends", "depth", "left", "right"),
+}
+
+
+@dataclass(frozen=True)
+class SearchSettings:
+    """How a dot is searched for: its starts and the thresholds of its stages.
+
+    docs/design/search.md (starts, race, reversal, loops), optics.md (PSF) and
+    stopping.md (stalls) give the measurements behind each default.
+    """
+
+    # "views": each view's monocular path at constant depth, the stereo starts only where
+    # both fit badly; "all": all four starts always; "ends": the streak-end start alone.
+    starts: Literal["views", "ends", "all"] = "views"
+    # A race winner whose residual RMS exceeds this multiple of σ brings in the stereo starts.
+    fallback_rms: float = 1.25
+    # Of two fits of one dot the second wins unless the first's AIC is lower by more than this.
+    aic_tie: float = 2.0
+    # The race's fits at the lowest degree stop after this many LM steps.
+    race_steps: int = 20
+    # Each stage of a monocular (view) fit stops after this many LM steps.
+    mono_steps: int = 30
+    # A monocular fit's lowest-degree stage stops at this looser χ² stall.
+    mono_stall: float = 2.0
+    # A stage that a higher degree continues stops at this looser χ² stall.
+    stage_stall: float = 2.0
+    # The arc is kept unless a polynomial's AIC is lower by more than this.
+    arc_aic_margin: float = 10.0
+    # The kept fit's PSF stage runs where freeing the PSF is predicted to lower χ² by more.
+    psf_gain: float = 2.0
+    # A fit whose normal turns by more than this (rad) is fitted again with the tilt reversed.
+    tilt_reversal_rad: float = 0.05
+    # A kept fit whose streak misfit (χ² per streak pixel) exceeds this gets loop starts.
+    loop_misfit: float = 1.3
+    # How many closed-loop starts (phases round the loop) such a dot is raced from.
+    loop_phases: int = 6
+    # Threads for a dot's starts; None: the usable CPU cores, at most 4.
+    workers: int | None = None
+
+    def __post_init__(self):
+        if self.starts not in STARTS:
+            raise ValueError(
+                f"`SearchSettings(starts={self.starts!r})` must be one of {sorted(STARTS)}"
+            )
+        if self.workers is not None and not (isinstance(self.workers, int) and self.workers >= 1):
+            raise ValueError(f"`SearchSettings(workers={self.workers!r})` must be at least 1")
+        for name in ("race_steps", "mono_steps", "loop_phases"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"`SearchSettings({name}={getattr(self, name)!r})` must be ≥ 1")
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What one call of the staged fit (`solve`, `fit_batch`) does; every field changes
+    data, not what is compiled.
+
+    degrees: the candidate degrees (None: `FitConfig.degrees`). arc: fit the arc after
+    them (None: `FitConfig.arc`). uncertainty: the kept fit's bound and PSF stage (False:
+    D_cov, D_sd and crlb_mm are NaN; for fits that only start or compare others).
+    max_steps: each stage's step cap below `FitConfig.max_steps` (a capped fit is not
+    converged; optimistix only). stall_chi2: each stage's χ² stall (None:
+    `FitConfig.stall_chi2`; optimistix only).
+    """
+
+    degrees: tuple[int, ...] | None = None
+    arc: bool | None = None
+    uncertainty: bool = True
+    max_steps: int | None = None
+    stall_chi2: float | None = None
+
+
+# `run(problems, plan, best)`: the fits of a list of problems under one plan, each
+# continuing from its `best` (or from its own start).
+Runner = Callable[[list[FitProblem], Plan, "list[FitResult] | None"], list[FitResult]]
+
+
+# ----------------------------------------------------------------------------- staged fit
+def _psf_stage(stage, stop, problem: FitProblem, result: FitResult, config, always: bool):
+    """`result` (a fit of `problem`) once more with both cameras' PSF variances free,
+    warm-started: kept `always` (`FitConfig.psf` "fit") or where its AIC is lower (batched
+    or not). Returns (the problem with the kept fit's pins, for its bound; the kept fit;
+    the PSF fit's steps)."""
+    free = dataclasses.replace(warm_start(problem, result), pin=psf_pins(problem.pin, free=True))
+    res = stage(free, config, stop)
+    better = jnp.ones(res.aic.shape, bool) if always else res.aic < result.aic
+    keep = jnp.isfinite(res.aic) & better
+    pin = jnp.where(keep[..., None], free.pin, problem.pin)
+    return dataclasses.replace(problem, pin=pin), select(keep, res, result), res.steps
+
+
+def _finish(stage, bounds, stop, problem, result, config, search, psf: bool, always: bool):
+    """The kept fit's bound and, with `psf`, its PSF stage (`_psf_stage`), `always` or
+    where the bound predicts a gain (`SearchSettings.psf_gain`), then that fit's own bound
+    (batched or not). Returns (the kept fit, the PSF stage's steps)."""
+    held, gain = bounds(problem, result)
+    tried = jnp.full(gain.shape, always) | (gain > search.psf_gain)
+    if not (psf and bool(jnp.any(tried))):
+        return held, 0
+    freed_problem, freed, steps = _psf_stage(stage, stop, problem, result, config, always)
+    freed, _ = bounds(freed_problem, freed)
+    return select(tried, freed, held), jnp.where(tried, steps, 0)
+
+
+def _as_arc(problem: FitProblem, result: FitResult) -> FitProblem:
+    """The problem with the arc path model, started from `result`'s path (batched or not)."""
+    arc = dataclasses.replace(problem.path, kind="arc")
+
+    def one(problem, arc, params):
+        cD, cr, ph = unpack(params, problem)
+        r, D = problem.path.poses(cD, cr)
+        cDa, _ = arc.fit_coefficients(r, D)
+        return cDa, cr, ph
+
+    f = jax.vmap(one) if result.params.ndim > 1 else one
+    cD, cr, ph = f(problem, arc, result.params)
+    pin = jnp.broadcast_to(layout_pins(arc, cD.shape[-2], cr.shape[-2]), problem.pin.shape)
+    return dataclasses.replace(
+        problem, path=arc, cD0=cD, cr0=cr, phot0=ph, pin=with_photometry_pins(pin, problem)
+    )
+
+
+def _staged(
+    stage,
+    bounds,
+    problem: FitProblem,
+    config: FitConfig,
+    plan: Plan,
+    best: FitResult | None,
+    search: SearchSettings,
+) -> FitResult:
+    """Fit the candidate degrees in turn, each warm-started from the last; stop at the
+    first degree whose AIC is no better than the best so far; then the arc from the best;
+    keep the smallest AIC.
+
+    `stage` solves one stage (`fit_stage`, or its batch), `bounds` adds the uncertainty
+    to a result (`bound`, or its batch), for the kept fit only (`plan.uncertainty`); the
+    selection is elementwise, so the same code serves `solve` and `fit_batch` (a batch
+    stops when none of its problems improved; the others keep their best). `best` is a
+    fit of this problem to continue from (its stages' steps are counted). A stage that a
+    higher degree continues stops at the looser `SearchSettings.stage_stall`; if the
+    degree kept is such a stage, it is finished at the plan's own stall from where it
+    stopped (the polish) before the arc and the bound.
+    """
+    stall = config.stall_chi2 if plan.stall_chi2 is None else plan.stall_chi2
+    stop = Stopping.of(stall, plan.max_steps)
+    loose_stop = Stopping.of(max(stall, search.stage_stall), plan.max_steps)
+    # The PSF stage (`FitConfig.psf`) is for the kept fit: the one whose bound is wanted.
+    # `psf` is read here only, not by the compiled fit: one compilation serves every mode.
+    psf = plan.uncertainty and config.psf != "none"
+    keep_psf = config.psf == "fit"
+    config = dataclasses.replace(config, psf="auto")
+    finish = functools.partial(_finish, stage, bounds, stop, config=config, search=search)
+    if config.path != "poly" or config.degree != "auto":
+        res = stage(problem, config, stop)
+        if not plan.uncertainty:
+            return res
+        kept, steps = finish(problem, res, psf=psf, always=keep_psf)
+        return dataclasses.replace(kept, steps=res.steps + steps)
+    degrees = sorted(set(config.degrees if plan.degrees is None else plan.degrees))
+    total_steps = 0 if best is None else best.steps
+    active = None if best is None else jnp.ones(best.aic.shape, bool)
+    if best is not None:
+        problem = warm_start(problem, best)
+    loose = None if best is None else jnp.zeros(best.aic.shape, bool)
+    for i, d in enumerate(degrees):
+        problem = dataclasses.replace(problem, pin=degree_pins(problem, d))
+        # A stage that a later one continues only brings the path near (the looser stall);
+        # the stage kept is finished at the plan's own threshold below (the polish).
+        later = i < len(degrees) - 1
+        res = stage(problem, config, loose_stop if later else stop)
+        total_steps = total_steps + res.steps
+        if best is None:
+            best, active = res, jnp.ones(res.aic.shape, bool)
+            loose = jnp.full(res.aic.shape, later)
+        else:
+            active = active & (res.aic < best.aic)
+            best = select(active, res, best)
+            loose = jnp.where(active, later, loose)
+            if not bool(jnp.any(active)):
+                break
+        # Warm start: the next stage begins where this one ended (the orders it adds at
+        # the values they had, pinned, in this stage: 0 for a straight start).
+        problem = warm_start(problem, res)
+    poly = dataclasses.replace(problem, pin=degree_pins(problem, best.degree))
+    if bool(jnp.any(loose)):
+        # The polish: the kept degree's fit, stopped loosely, goes on from where it ended.
+        res = stage(warm_start(poly, best), config, stop)
+        total_steps = total_steps + jnp.where(loose, res.steps, 0)
+        best = select(loose, res, best)
+    if (config.arc if plan.arc is None else plan.arc) and problem.cD0.shape[-2] >= ARC_ROWS:
+        arc_problem = _as_arc(problem, best)
+        res = stage(arc_problem, config, stop)
+        total_steps = total_steps + res.steps
+        keep = res.aic < best.aic + search.arc_aic_margin
+        if plan.uncertainty:  # the model kept, its PSF and bound (both, in a mixed batch)
+            if bool(jnp.any(keep)):
+                res, steps = finish(arc_problem, res, psf=psf, always=keep_psf)
+                total_steps = total_steps + jnp.where(keep, steps, 0)
+            if not bool(jnp.all(keep)):
+                best, steps = finish(poly, best, psf=psf, always=keep_psf)
+                total_steps = total_steps + jnp.where(keep, 0, steps)
+        best = select(keep, res, best)
+    elif plan.uncertainty:
+        best, steps = finish(poly, best, psf=psf, always=keep_psf)
+        total_steps = total_steps + steps
+    return dataclasses.replace(best, steps=total_steps)
+
+
+def solve(
+    problem: FitProblem,
+    config: FitConfig = FitConfig(),
+    plan: Plan = Plan(),
+    *,
+    best: FitResult | None = None,
+    search: SearchSettings = SearchSettings(),
+) -> FitResult:
+    """Fit one problem: its staged LM fit, then the Fisher covariance of the fit kept.
+
+    With `config.degree == "auto"` the candidate degrees are fitted in turn (`_staged`);
+    `FitResult.steps` is then the total over the stages and `FitResult.degree` the degree
+    kept. `plan` (`Plan`) narrows the stages without recompiling; `best` continues from an
+    earlier fit of the same problem (e.g. a race's winner). The arc is one more
+    compilation (a new path model).
+    """
+    return _staged(fit_stage, bound, without_offsets(problem), config, plan, best, search)
+
+
+def fit_batch(
+    problems: FitProblem,
+    config: FitConfig = FitConfig(),
+    plan: Plan = Plan(),
+    *,
+    best: FitResult | None = None,
+    search: SearchSettings = SearchSettings(),
+    devices=None,
+) -> FitResult:
+    """`solve` on a stacked batch of problems (`fit.stack_problems`), vmapped and sharded
+    over `devices` (`fit.shard`; default all of `jax.devices()`); `best` a stacked result
+    of the same batch."""
+    b = jax.tree.leaves(problems)[0].shape[0]
+    problems, pad = shard(problems, devices)
+    best = None if best is None else pad_batch(best, pad)
+    out = _staged(fit_stage_batch, bound_batch, problems, config, plan, best, search)
+    return jax.tree.map(lambda x: x[:b], out)
+
+
+def one_by_one(config: FitConfig, search: SearchSettings) -> Runner:
+    """A `Runner` that solves each problem on its own (`solve`)."""
+
+    def run(problems, plan, best=None):
+        best = [None] * len(problems) if best is None else best
+        return [
+            solve(p, config, plan, best=b, search=search)
+            for p, b in zip(problems, best, strict=True)
+        ]
+
+    return run
+
+
+def as_batch(config: FitConfig, search: SearchSettings) -> Runner:
+    """A `Runner` that solves the problems as one batch (`fit_batch`)."""
+
+    def run(problems, plan, best=None):
+        if best is not None:
+            best = jax.tree.map(lambda *xs: jnp.stack(xs), *best)
+        res = fit_batch(stack_problems(problems), config, plan, best=best, search=search)
+        return [jax.tree.map(lambda x, k=k: x[k], res) for k in range(len(problems))]
+
+    return run
+
+
+# ----------------------------------------------------------------------------- starts
+def default_workers() -> int:
+    """Threads for a dot's starts: the CPU cores this process may use, at most 4 (the most
+    starts raced at once)."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        n = os.cpu_count() or 1
+    return max(1, min(n, 4))
+
+
+def _second_wins(a: FitResult, b: FitResult, search: SearchSettings) -> bool:
+    """Of two fits of the same dot, whether the second has the smaller AIC (χ² + 2k);
+    within `SearchSettings.aic_tie` of each other (no evidence either way), the second."""
+    return not bool(a.aic < b.aic - search.aic_tie)
+
+
+def _fits_badly(r: FitResult, search: SearchSettings) -> bool:
+    """A race winner that did not converge or leaves residuals above `fallback_rms` σ."""
+    rms = float(r.residual_rms)
+    return not (bool(r.converged) and rms <= search.fallback_rms * float(r.noise_sigma))
+
+
+def _tilt_turn(r: FitResult) -> float:
+    """How far (rad) a fit's normal turns over the exposure: the largest change of rx or
+    ry from the first moment to the last."""
+    rr = np.asarray(r.r)
+    return float(np.max(np.abs(rr[-1, :2] - rr[0, :2])))
+
+
+def loop_starts(D: Float[np.ndarray, "N 3"], phases: int = 6) -> list[np.ndarray]:
+    """Closed-loop starts from a fitted path D (N, 3): the ellipse in the plane of D's two
+    principal axes, of the same spread (a uniform sweep of a semi-axis a has standard
+    deviation a/√2), traversed once over the exposure from `phases` evenly spaced starting
+    angles. One sense of rotation: the other sense from angle φ is the time reversal of
+    this one from another angle, and draws the same streak."""
+    D = np.asarray(D, dtype=float)
+    c = D.mean(axis=0)
+    _, S, Vt = np.linalg.svd(D - c, full_matrices=False)
+    a = S[:2] * np.sqrt(2.0 / len(D))
+    turn = 2.0 * np.pi * np.asarray(moment_times(len(D)))
+    out = []
+    for k in range(phases):
+        phi = 2.0 * np.pi * k / phases + turn
+        out.append(c + a[0] * np.cos(phi)[:, None] * Vt[0] + a[1] * np.sin(phi)[:, None] * Vt[1])
+    return out
+
+
+def _race(prep, ks, run, plan, which, search, workers, best=None, best_problem=None):
+    """Race dots `ks` from the starts named in `which` ("ends", "depth", "left", "right")
+    under `plan` (the lowest degree, or all stages where there is no degree race): the
+    winning fit and problem of each dot. `best`/`best_problem`: earlier winners to race
+    against (raced first: a later start wins an AIC tie). Each start's fits (a view
+    start's monocular stages, then its race fit) are independent of the other starts':
+    with `workers` > 1 they run in that many threads (XLA runs a small fit's ops on one
+    core, and releases the GIL)."""
+    first = [prep.problems[k] for k in ks]
+    cfg = prep.config
+    degree_race = plan.degrees is not None
+    # A view start needs the image path's shape, not its finest detail: the monocular
+    # fits stop at the second-lowest candidate degree.
+    mono_degrees = tuple(sorted(set(cfg.degrees))[:2]) if degree_race else None
+    mono_plan = Plan(arc=False, uncertainty=False, max_steps=search.mono_steps)
+
+    def start(name):
+        """One start's problems for dots `ks`, and their race fits."""
+        if name == "ends":
+            ps = first
+        elif name == "depth":
+            ps = [prep.alternatives[k] for k in ks]
+        else:
+            c = ("left", "right").index(name)
+            mono = [monocular(p, c, prep.capture.rig) for p in first]
+            if mono_degrees is None:
+                mono = run(mono, mono_plan, None)
+            else:
+                # The lowest degree only brings the path near (the looser `mono_stall`);
+                # the next goes on from it at the usual threshold.
+                near_plan = dataclasses.replace(
+                    mono_plan, degrees=mono_degrees[:1], stall_chi2=search.mono_stall
+                )
+                near = run(mono, near_plan, None)
+                mono = run(mono, dataclasses.replace(mono_plan, degrees=mono_degrees[1:]), near)
+            ps = [
+                prep.problem_for(
+                    k,
+                    np.asarray(m.r),
+                    view_start(prep.capture.rig, prep.targets[k], np.asarray(m.D), c),
+                )
+                for k, m in zip(ks, mono, strict=True)
+            ]
+        return ps, run(ps, plan, None)
+
+    if workers > 1 and len(which) > 1:
+        with ThreadPoolExecutor(min(workers, len(which))) as pool:
+            raced = list(pool.map(start, which))
+    else:
+        raced = [start(name) for name in which]
+    if best is None:
+        (best_problem, best), raced = raced[0], raced[1:]
+        best, best_problem = list(best), list(best_problem)
+    for ps, rs in raced:
+        for j, (p, r) in enumerate(zip(ps, rs, strict=True)):
+            if _second_wins(best[j], r, search):
+                best[j], best_problem[j] = r, p
+    return best, best_problem
+
+
+def _loops(prep, ks, run, best, degree: int, arc: bool, search, workers) -> list[FitResult]:
+    """The dots whose kept fit leaves their streak unexplained (`loop_misfit`) or, with
+    the arc fitted (`arc`), kept a polynomial over it, raced from the loop starts around
+    their path at `degree` (`race_steps` each); the best goes on through the remaining
+    stages (the arc, the PSF, the bound) and is kept where its AIC is lower."""
+    looped = [
+        j
+        for j, (k, b) in enumerate(zip(ks, best, strict=True))
+        if (arc and int(b.degree) >= 0) or streak_misfit(prep.problems[k], b) > search.loop_misfit
+    ]
+    if not looped:
+        return best
+    # Each dot's starts: its loops, at its kept fit's mean tilt.
+    starts = {j: loop_starts(best[j].D, search.loop_phases) for j in looped}
+    tilts = {
+        j: np.repeat(np.asarray(best[j].r).mean(0, keepdims=True), len(best[j].r), 0)
+        for j in looped
+    }
+    race_plan = Plan(degrees=(degree,), arc=False, uncertainty=False, max_steps=search.race_steps)
+
+    def phase(i):
+        ps = [prep.problem_for(ks[j], tilts[j], starts[j][i]) for j in looped]
+        return ps, run(ps, race_plan, None)
+
+    with ThreadPoolExecutor(max(1, min(workers, search.loop_phases))) as pool:
+        raced = list(pool.map(phase, range(search.loop_phases)))
+    best = list(best)
+    for n, j in enumerate(looped):
+        ps, rs = min(((ps[n], rs[n]) for ps, rs in raced), key=lambda x: float(x[1].aic))
+        (alt,) = run([ps], Plan(degrees=(degree,)), [rs])
+        if float(alt.aic) < float(best[j].aic):
+            best[j] = alt
+    return best
+
+
+def fit_dots(
+    prep: PreparedCapture,
+    ks: Sequence[int],
+    run: Runner,
+    search: SearchSettings = SearchSettings(),
+) -> list[FitResult]:
+    """Fit dots `ks` of a prepared capture from several starts each; keep the smallest AIC.
+
+    The starts: for each camera, the path of a fit to that camera's crop alone
+    (`prepare.monocular`) put at constant depth (`prepare.view_start`); the streak-end
+    path; its constant-depth variant. A straight stereo start can pair the moments of the
+    two views wrongly (the two images are each explained, but the depth trend is reversed
+    or folded), a local minimum that no small perturbation leaves; one view alone has no
+    pairing to get wrong, and its path is a start from which the stereo fit only has the
+    depth to find. `search.starts` picks them (`SearchSettings`); with "views" the stereo
+    starts join only for a dot whose best view start fits badly.
+
+    With the default degree="auto", the starts race at the lowest candidate degree and
+    only the winner goes on to the higher ones and the arc. A kept fit whose normal turns
+    by more than `tilt_reversal_rad` is fitted once more, all stages, from its own path
+    with the tilt reversed in time (lower AIC kept); one that leaves its streak
+    unexplained or keeps a polynomial over the arc is raced from closed-loop starts around
+    its path (`loop_starts`; lower AIC kept). `run` fits a list of problems under a `Plan`
+    (`one_by_one`, `as_batch`); the starts of a race run in `search.workers` threads, so
+    `run` must be safe to call from several threads at once.
+    """
+    ks = list(ks)
+    cfg = prep.config
+    degree_race = cfg.path == "poly" and cfg.degree == "auto"
+    lowest = min(cfg.degrees)
+    # The race's fits are final only when there is no degree race; otherwise they only
+    # compare starts, and stop at `race_steps` (the winner goes on).
+    if degree_race:
+        plan = Plan(degrees=(lowest,), arc=False, uncertainty=False, max_steps=search.race_steps)
+    else:
+        plan = Plan(arc=False)
+    workers = default_workers() if search.workers is None else search.workers
+    best, best_problem = _race(prep, ks, run, plan, STARTS[search.starts], search, workers)
+    bad = (
+        [j for j, b in enumerate(best) if _fits_badly(b, search)]
+        if search.starts == "views"
+        else []
+    )
+    if bad:
+        # The stereo starts, for the dots that neither view start fits (a monocular fit
+        # gone astray in both views); no warning: the result is judged on its own.
+        more, more_problem = _race(
+            prep,
+            [ks[j] for j in bad],
+            run,
+            plan,
+            ("ends", "depth"),
+            search,
+            workers,
+            best=[best[j] for j in bad],
+            best_problem=[best_problem[j] for j in bad],
+        )
+        for j, r, p in zip(bad, more, more_problem, strict=True):
+            best[j], best_problem[j] = r, p
+    if degree_race:
+        higher = tuple(d for d in sorted(set(cfg.degrees)) if d > lowest)
+        best = run(best_problem, Plan(degrees=higher), best)  # then the arc, with `cfg.arc`
+    turned = [j for j, b in enumerate(best) if _tilt_turn(b) > search.tilt_reversal_rad]
+    if turned:
+        flipped = [
+            prep.problem_for(ks[j], np.asarray(best[j].r)[::-1], np.asarray(best[j].D))
+            for j in turned
+        ]
+        for j, alt in zip(turned, run(flipped, Plan(), None), strict=True):
+            if float(alt.aic) < float(best[j].aic):
+                best[j] = alt
+    if degree_race:
+        best = _loops(prep, ks, run, best, max(cfg.degrees), cfg.arc, search, workers)
+    # Report the streak-end path as the initial path (the contract's initial_moments).
+    first = [prep.problems[k] for k in ks]
+    return [dataclasses.replace(b, r0=p.r0, D0=p.D0) for b, p in zip(best, first, strict=True)]
