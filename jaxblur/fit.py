@@ -43,6 +43,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
+from .autodiff import all_zero, instantiate, is_zero
 from .camera import StereoRig
 from .path import ARC_ROWS, PathModel, make_path_model
 from .render import (
@@ -50,9 +51,6 @@ from .render import (
     Crop,
     DotTarget,
     Photometry,
-    _all_zero,
-    _instantiate,
-    _is_zero,
     make_crop,
     mean_coverage,
     mean_coverage_jacobian,
@@ -510,7 +508,7 @@ def _camera_image_jvp(c, primals, tangents):
     # `_camera_model` applies it.
     z, problem = primals
     dz, dproblem = tangents
-    if _is_zero(dz):
+    if is_zero(dz):
         out = _camera_model(z, problem, c, "block")
         tangent = jnp.zeros_like(out)
     else:
@@ -538,13 +536,13 @@ def _camera_image_jvp(c, primals, tangents):
             + ph[1] * dblurred[..., None] * dph[2]
         )
         tangent = J @ dz
-    if not _all_zero(dproblem):
+    if not all_zero(dproblem):
         # Derivatives with respect to the problem's data (the crops' rays in the
         # calibration sensitivities of experiments/gradcheck.py): plain forward mode.
         _, t2 = jax.jvp(
             lambda q: _camera_model(z, q, c, "block"),
             (problem,),
-            (_instantiate(dproblem, problem),),
+            (instantiate(dproblem, problem),),
         )
         tangent = tangent + t2
     return out, tangent

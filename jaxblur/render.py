@@ -57,6 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
+from .autodiff import all_zero, instantiate, is_zero
 from .camera import Camera
 from .rotation import euler_to_matrix
 
@@ -926,37 +927,15 @@ def _mean_coverage_fast(crop, target, r_sub, D_sub):
     return _mean_coverage_primal(crop, target, r_sub, D_sub, "box")
 
 
-def _is_zero(t):
-    return isinstance(t, jax.custom_derivatives.SymbolicZero)
-
-
-def _instantiate(tangents, primals):
-    """A custom_jvp rule's symbolic-zero tangents (`symbolic_zeros=True`) as arrays, to
-    pass on to `jax.jvp` (float0 for integer and boolean leaves, e.g. the crop's `ok`)."""
-
-    def inst(t, p):
-        if not _is_zero(t):
-            return t
-        if jnp.issubdtype(jnp.result_type(p), jnp.inexact):
-            return jnp.zeros_like(p)
-        return np.zeros(jnp.shape(p), jax.dtypes.float0)
-
-    return jax.tree.map(inst, tangents, primals, is_leaf=_is_zero)
-
-
-def _all_zero(tangents) -> bool:
-    return all(_is_zero(t) for t in jax.tree.leaves(tangents, is_leaf=_is_zero))
-
-
 def _mean_coverage_fast_jvp(primals, tangents):
     crop, target, r_sub, D_sub = primals
     dcrop, dtarget, dr, dD = tangents
-    if _is_zero(dr) and _is_zero(dD):
+    if is_zero(dr) and is_zero(dD):
         out = _mean_coverage_primal(crop, target, r_sub, D_sub, "box")
         tangent = jnp.zeros_like(out)
     else:
-        dr = jnp.zeros_like(r_sub) if _is_zero(dr) else dr
-        dD = jnp.zeros_like(D_sub) if _is_zero(dD) else dD
+        dr = jnp.zeros_like(r_sub) if is_zero(dr) else dr
+        dD = jnp.zeros_like(D_sub) if is_zero(dD) else dD
         dpose = jnp.concatenate([dr, dD], axis=-1)[..., None]  # (M, 6, 1)
         # Under jacfwd / vmap of this rule the kernel's planes are primal-only, computed
         # once; only the tangent products and the ring scatter carry the batch.
@@ -964,11 +943,11 @@ def _mean_coverage_fast_jvp(primals, tangents):
         tangent = tangent[..., 0]
     # The camera and target enter through the plain forward-mode rule; with
     # symbolic_zeros their (usual) zero tangents cost nothing.
-    if not _all_zero((dcrop, dtarget)):
+    if not all_zero((dcrop, dtarget)):
         _, t2 = jax.jvp(
             lambda c, tg: _mean_coverage_primal(c, tg, r_sub, D_sub, "box"),
             (crop, target),
-            _instantiate((dcrop, dtarget), (crop, target)),
+            instantiate((dcrop, dtarget), (crop, target)),
         )
         tangent = tangent + t2
     return out, tangent
