@@ -6,7 +6,7 @@ radius 5 mm at ≈ 1000 mm moving on a helical arc with a drift in depth and a s
 (≈ 18 px of blur), 16 moments, 4 sub-samples per moment. Timed (jit-compiled, best of
 several runs, after one warm-up):
 
-- render: both blurred crops (`render_smp`), with the evaluation window of `window_for`
+- render: both blurred crops (`render_smp`), with the evaluation patch of `patch_for`
   and, for reference, every pixel evaluated;
 - Jacobian: ∂(both crops)/∂(16 × 6 pose parameters), `jax.jacfwd` through
   `mean_coverage`'s block-structured custom_jvp, against a plain `jax.jacfwd` of the same
@@ -74,7 +74,7 @@ def crop_at(camera, D, size: int, **kw):
     uv = np.asarray(camera.project(jnp.asarray(np.mean(np.asarray(D), axis=0))))
     u0 = int(round(float(uv[0]))) - size // 2
     v0 = int(round(float(uv[1]))) - size // 2
-    return render.make_crop(camera, u0, v0, size, size, **kw)
+    return render.make_ray_grid(camera, u0, v0, size, size, **kw)
 
 
 def best_ms(f, *args, repeats: int) -> float:
@@ -102,9 +102,9 @@ def main(argv: list[str] | None = None) -> dict:
     phot = render.Photometry(BACKGROUND, CONTRAST)
     r, D = canonical_path(moments, blur_mm=7.0 * moments / 16)
     r_sub, D_sub = render.substep_poses(r, D, substeps)
-    windows = [render.window_for(cam, target, D_sub) for cam in rig.cameras]
+    patches = [render.patch_for(cam, target, D_sub) for cam in rig.cameras]
     full = [crop_at(cam, D, size) for cam in rig.cameras]
-    crops = [c.with_window(w) for c, w in zip(full, windows, strict=True)]
+    crops = [c.with_patch(w) for c, w in zip(full, patches, strict=True)]
     blur_px = [
         float(np.linalg.norm(np.diff(np.asarray(cam.project(D))[[0, -1]], axis=0)))
         for cam in rig.cameras
@@ -130,7 +130,7 @@ def main(argv: list[str] | None = None) -> dict:
     f_plain = jax.jit(jax.jacfwd(plain_images, argnums=(0, 1)))
     t_render = best_ms(f_render, crops, r, D, repeats=repeats)
     t_block = best_ms(f_block, r, D, crops, repeats=repeats)
-    # Every pixel evaluated (no window): the reference rows, skipped in --quick.
+    # Every pixel evaluated (no patch): the reference rows, skipped in --quick.
     t_render_full = None if args.quick else best_ms(f_render, full, r, D, repeats=repeats)
     t_block_full = None if args.quick else best_ms(f_block, r, D, full, repeats=repeats // 4)
     t_plain = best_ms(f_plain, r, D, full, repeats=max(1, min(3, repeats)))
@@ -138,26 +138,26 @@ def main(argv: list[str] | None = None) -> dict:
     Jp = f_plain(r, D, full)
     jac_diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(Jb, Jp, strict=True))
 
-    # Accuracy against the high-fidelity truth (its crops use the same windows).
+    # Accuracy against the high-fidelity truth (its crops use the same patches).
     f_truth = jax.jit(
         lambda c, r, D: render.render_smp(c, target, phot, r, D, substeps=truth_sub, edge="hard")
     )
     err = []
-    for cam, c, w, fast in zip(rig.cameras, crops, windows, f_render(crops, r, D), strict=True):
-        fine = render.make_crop(cam, c.u0, c.v0, size, size, supersample=truth_ss, window=w)
+    for cam, c, w, fast in zip(rig.cameras, crops, patches, f_render(crops, r, D), strict=True):
+        fine = render.make_ray_grid(cam, c.u0, c.v0, size, size, supersample=truth_ss, patch=w)
         err.append(float(jnp.max(jnp.abs(fast - f_truth(fine, r, D)))))
     err_pct = 100.0 * max(err) / CONTRAST
 
     rows = [
-        ("render, 2 crops, windowed", t_render),
+        ("render, 2 crops, in patches", t_render),
         ("render, 2 crops, every pixel", t_render_full),
-        ("Jacobian, block custom_jvp, windowed", t_block),
+        ("Jacobian, block custom_jvp, in patches", t_block),
         ("Jacobian, block custom_jvp, every pixel", t_block_full),
         ("Jacobian, plain jax.jacfwd", t_plain),
     ]
     print(
         f"{len(crops)} crops {size}x{size}, {moments} moments x {substeps} sub-samples, "
-        f"windows {windows}, blur {blur_px[0]:.1f} / {blur_px[1]:.1f} px, "
+        f"patches {patches}, blur {blur_px[0]:.1f} / {blur_px[1]:.1f} px, "
         f"{os.cpu_count()} CPUs, {jax.default_backend()}, dtype {jnp.asarray(r).dtype}"
     )
     print(f"{'what':44s} {'ms':>10s}")
@@ -173,7 +173,7 @@ def main(argv: list[str] | None = None) -> dict:
         "crop": size,
         "moments": moments,
         "substeps": substeps,
-        "windows": windows,
+        "patches": patches,
         "blur_px": blur_px,
         "render_ms": t_render,
         "render_full_ms": t_render_full,

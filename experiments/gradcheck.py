@@ -2,7 +2,7 @@
 sensitivity to the calibration through the Levenberg–Marquardt solve.
 
 Part 1 (renderer). For each parameter group of the SMP renderer (`render.render_smp`,
-with the crop's rays rebuilt by `render.make_crop` from the camera inside the function):
+with the crop's rays rebuilt by `render.make_ray_grid` from the camera inside the function):
 the moments' rotations r and positions D, the camera's intrinsics (fx, fy, cx, cy), its
 distortion (k1, k2, p1, p2, k3), its pose (rvec, t), the dot's radius and the photometry
 (background, contrast). `jax.test_util.check_grads` (forward and reverse mode, first order)
@@ -16,7 +16,7 @@ drops to rounding.
 
 Part 2 (fit). The fitted path D (`FitResult.D`) as a function of the calibration: the left
 camera's fx and the stereo baseline ‖T‖ (T scaled along itself). The function
-calibration → D_fit rebuilds both crops' rays from the perturbed rig (`make_crop`),
+calibration → D_fit rebuilds both crops' rays from the perturbed rig (`make_ray_grid`),
 swaps them into the `fit.FitProblem` (`equinox.tree_at`) and calls `fit.solve`; its
 derivative is `jax.jvp` through optimistix's implicit adjoint (the implicit function
 theorem at the optimum, `optx.ImplicitAdjoint`, the default), compared with central
@@ -51,7 +51,7 @@ from jax.test_util import check_grads
 from jaxblur.camera import Camera
 from jaxblur.fit import FitConfig, prepare_problem, solve
 from jaxblur.io import load_capture
-from jaxblur.render import DotTarget, Photometry, make_crop, render_smp, substeps_for
+from jaxblur.render import DotTarget, Photometry, make_ray_grid, render_smp, substeps_for
 from jaxblur.rotation import matrix_to_rodrigues, rodrigues_to_matrix
 from jaxblur.synth import canonical_rig, synthesize
 
@@ -84,14 +84,14 @@ def renderer_groups(
     cam, (u0, v0, w, h), r0, D0 = renderer_problem()
     target = DotTarget(5.0)
     phot = Photometry(20.0, 180.0)
-    crop0 = make_crop(cam, u0, v0, w, h)
+    crop0 = make_ray_grid(cam, u0, v0, w, h)
     rvec0 = matrix_to_rodrigues(cam.R)
 
     def img(crop=crop0, tg=target, ph=phot, r=r0, D=D0):
         return render_smp(crop, tg, ph, r, D, substeps=substeps)
 
     def with_cam(c):
-        return make_crop(c, u0, v0, w, h)
+        return make_ray_grid(c, u0, v0, w, h)
 
     def intr(k):
         return img(crop=with_cam(Camera(k[0], k[1], k[2], k[3], cam.skew, cam.dist, cam.R, cam.t)))
@@ -233,7 +233,7 @@ def calibration_to_fit(rig, problem, windows, config: FitConfig) -> Callable:
     def fn(theta):
         left = eqx.tree_at(lambda c: c.fx, rig.left, theta[0])
         right = eqx.tree_at(lambda c: c.t, rig.right, rig.right.t * theta[1])
-        crops = (make_crop(left, *wl), make_crop(right, *wr))
+        crops = (make_ray_grid(left, *wl), make_ray_grid(right, *wr))
         return solve(eqx.tree_at(lambda p: p.crops, problem, crops), config).D
 
     return jax.jit(fn)

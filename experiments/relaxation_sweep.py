@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxblur import Camera, deblur, relax
-from jaxblur.render import make_crop, moment_times
+from jaxblur.render import make_ray_grid, moment_times
 
 
 def poisson_2d(m: int) -> np.ndarray:
@@ -89,7 +89,7 @@ def deblur_problem(side: int, moments: int = 16):
     cam = Camera.from_opencv(K, [-0.12, 0.05, 1e-4, 1e-4, 0.0])
     D0 = np.array([0.0, 0.0, 1000.0])
     uc = np.asarray(cam.project(jnp.asarray(D0)))
-    crop = make_crop(cam, int(uc[0]) - side // 2, int(uc[1]) - side // 2, side, side)
+    crop = make_ray_grid(cam, int(uc[0]) - side // 2, int(uc[1]) - side // 2, side, side)
     t = moment_times(moments) - 0.5
     D = jnp.asarray(D0 + np.outer(t, [5.0, 1.5, 0.0]) + np.outer(t**2, [0.0, 2.0, 0.0]))
     r = jnp.asarray(np.outer(t, [0.02, 0.01, 0.0]))

@@ -25,7 +25,7 @@ from .io import (
 )
 from .metrics import blur_degree, path_error
 from .path import PathModel, make_path_model
-from .render import DotTarget, Photometry, make_crop, pmp_image, render_smp
+from .render import DotTarget, Photometry, make_ray_grid, pmp_image, render_smp
 from .rotation import euler_to_matrix, matrix_to_euler, matrix_to_rodrigues, rodrigues_to_matrix
 
 __version__ = "0.1.0"
@@ -47,8 +47,8 @@ __all__ = [
     "fit_batch",
     "load_calibration",
     "load_capture",
-    "make_crop",
     "make_path_model",
+    "make_ray_grid",
     "matrix_to_euler",
     "matrix_to_rodrigues",
     "path_error",

@@ -42,7 +42,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from . import relax
 from .camera import Camera
-from .render import Crop, intersect_plane
+from .render import RayGrid, intersect_plane
 from .rotation import euler_to_matrix
 
 __all__ = [
@@ -195,7 +195,7 @@ class TextureGrid(eqx.Module):
 
 
 def smp_operator(
-    crop: Crop,
+    crop: RayGrid,
     r_sub: Float[ArrayLike, "K 3"],
     D_sub: Float[ArrayLike, "K 3"],
     grid: TextureGrid,
@@ -219,7 +219,7 @@ def smp_operator(
 
 
 def pmp_operator(
-    crop: Crop,
+    crop: RayGrid,
     camera: Camera,
     r: Float[ArrayLike, "N 3"],
     D: Float[ArrayLike, "N 3"],

@@ -48,16 +48,16 @@ from .camera import StereoRig
 from .path import ARC_ROWS, PathModel, make_path_model
 from .render import (
     PSF_RADIUS,
-    Crop,
     DotTarget,
     Photometry,
-    make_crop,
+    RayGrid,
+    make_ray_grid,
     mean_coverage,
     mean_coverage_jacobian,
+    patch_for,
     psf_blur,
     ring_for,
     substeps_for,
-    window_for,
 )
 
 __all__ = [
@@ -173,7 +173,7 @@ _CHI2_STALL = 0.01
 class FitProblem(eqx.Module):
     """Everything one target's fit needs, as arrays (vmappable across targets)."""
 
-    crops: tuple[Crop, Crop]
+    crops: tuple[RayGrid, RayGrid]
     observed: tuple[Float[Array, "H W"], Float[Array, "H W"]]
     weight: tuple[Float[Array, "H W"], Float[Array, "H W"]]
     sigma: Float[Array, "2"]
@@ -289,9 +289,9 @@ def prepare_problem(
 ) -> tuple[FitProblem, int]:
     """Build a `FitProblem` from full images, crop windows (u0, v0, w, h) and an initial path.
 
-    `window` (px) is the evaluation window of each sub-sample (`render.Crop.window`);
-    None sizes it from the initial path with `render.window_for`; `ring` likewise the
-    pixels per sub-sample its pose Jacobian is evaluated at (`render.Crop.ring`,
+    `window` (px) is the evaluation window of each sub-sample (`render.RayGrid.patch`);
+    None sizes it from the initial path with `render.patch_for`; `ring` likewise the
+    pixels per sub-sample its pose Jacobian is evaluated at (`render.RayGrid.ring`,
     `render.ring_for`). Problems that are to be batched, or to share one compilation,
     need the same window and ring: pass common ones. `psf_search` frees each camera's
     PSF variance for the whole fit (except its `monocular` starts) instead of for the
@@ -324,9 +324,11 @@ def prepare_problem(
         # Evaluate each sub-sample only in a window around the dot's projected centre
         # (exact while the window holds the dot; sized from the initial path with a margin
         # for the fit's moves): a 64×64 crop holds a ~25 px dot, so this is ~3× less work.
-        win = window if window is not None else window_for(cam, target, D0, margin_px=6.0)
+        win = window if window is not None else patch_for(cam, target, D0, margin_px=6.0)
         ring_px = ring if ring is not None else ring_for(cam, target, D0)
-        crop = make_crop(cam, u0, v0, w, h, window=win if win < min(w, h) else None, ring=ring_px)
+        crop = make_ray_grid(
+            cam, u0, v0, w, h, patch=win if win < min(w, h) else None, ring=ring_px
+        )
         b0, s0 = estimate_noise(sub)
         if gain:
             var = s0**2 + gain * (_box3(sub) - b0)

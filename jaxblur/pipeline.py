@@ -38,7 +38,7 @@ from .fit import (
     streak_misfit,
 )
 from .io import Capture, load_capture, write_result
-from .render import DotTarget, moment_times, ring_for, substeps_for, window_for
+from .render import DotTarget, moment_times, patch_for, ring_for, substeps_for
 
 __all__ = [
     "FittedTarget",
@@ -239,7 +239,7 @@ def prepare_capture(
     target = DotTarget(capture.radius_mm, capture.polarity)
     S = config.substeps or substeps_for(max(moment_step_px(capture.rig, D0) for _r0, D0 in inits))
     window = max(
-        window_for(cam, target, D0, margin_px=6.0)
+        patch_for(cam, target, D0, margin_px=6.0)
         for _r0, D0 in inits
         for cam in capture.rig.cameras
     )

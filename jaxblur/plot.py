@@ -30,7 +30,7 @@ from .render import (
     DotTarget,
     Photometry,
     blurred_image,
-    make_crop,
+    make_ray_grid,
     pmp_image,
     substep_poses,
     substeps_for,
@@ -179,7 +179,7 @@ def fit_images(
     images = (capture.left, capture.right)
     for c, (cam, img) in enumerate(zip(capture.rig.cameras, images, strict=True)):
         u0, v0, w, h = fitted.windows[c]
-        crop = make_crop(cam, u0, v0, w, h)
+        crop = make_ray_grid(cam, u0, v0, w, h)
         ph = Photometry(*phot[c])  # background, contrast, PSF variance
         if model == "smp":
             m = blurred_image(crop, target, ph, r_sub, D_sub, psf_radius=PSF_RADIUS)

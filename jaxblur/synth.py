@@ -37,7 +37,7 @@ from jaxtyping import Array, ArrayLike, Float, UInt
 
 from .camera import Camera, StereoRig
 from .io import write_capture, write_result
-from .render import make_crop, moment_times
+from .render import make_ray_grid, moment_times
 from .rotation import euler_to_matrix
 
 __all__ = [
@@ -457,13 +457,13 @@ def _largest_divisor(n: int, at_most: int) -> int:
 def _hifi_coverage(camera, radius_mm, path, *, width, height, supersample, time_samples):
     # The crop is taken at (0, 0) of a camera whose principal point is shifted by the crop's
     # offset, so that the offset is traced data and one compilation serves every position.
-    crop = make_crop(camera, 0, 0, width, height, supersample=supersample)
-    d = crop.dirs.reshape(-1, 3)
-    ok = crop.ok.reshape(-1)
+    grid = make_ray_grid(camera, 0, 0, width, height, supersample=supersample)
+    d = grid.dirs.reshape(-1, 3)
+    ok = grid.ok.reshape(-1)
     t = (jnp.arange(time_samples, dtype=d.dtype) + 0.5) / time_samples  # midpoint rule
     r, D = path.pose(t)
     Rm = euler_to_matrix(r)  # (T, 3, 3)
-    o = jnp.einsum("tji,tj->ti", Rm, crop.origin - D)  # camera centre in each target frame
+    o = jnp.einsum("tji,tj->ti", Rm, grid.origin - D)  # camera centre in each target frame
     R2 = radius_mm * radius_mm
     chunk = _largest_divisor(time_samples, 16)
 
@@ -518,7 +518,7 @@ def render_path_crop(
     """High-fidelity mean coverage of the pixels u0 ≤ u < u0 + width, v0 ≤ v < v0 + height.
 
     The dot's hard-edged disc (render's edge="hard") is point-sampled at supersample²
-    sub-pixel points (with the camera's full distortion, through `render.make_crop`) and
+    sub-pixel points (with the camera's full distortion, through `render.make_ray_grid`) and
     at `time_samples` times spread evenly over the exposure on the continuous path, and
     the inside fractions are averaged. Memory stays bounded: time is scanned in chunks.
     """

@@ -10,7 +10,14 @@ from helpers import canonical_rig
 
 from jaxblur import deblur as db
 from jaxblur import relax
-from jaxblur.render import DotTarget, Photometry, make_crop, moment_times, pmp_image, sharp_coverage
+from jaxblur.render import (
+    DotTarget,
+    Photometry,
+    make_ray_grid,
+    moment_times,
+    pmp_image,
+    sharp_coverage,
+)
 
 S = 16  # crop side (pixels): small, compile time dominates
 
@@ -20,7 +27,7 @@ def scene():
     cam = canonical_rig().cameras[0]
     D0 = np.array([0.0, 0.0, 1000.0])
     uc = np.asarray(cam.project(jnp.asarray(D0)))
-    crop = make_crop(cam, int(uc[0]) - S // 2, int(uc[1]) - S // 2, S, S)
+    crop = make_ray_grid(cam, int(uc[0]) - S // 2, int(uc[1]) - S // 2, S, S)
     t = moment_times(8)
     D = jnp.asarray(D0 + np.outer(t - 0.5, [2.0, 0.8, 0.0]))  # ≈ 5 px of blur
     r = jnp.asarray(np.outer(t - 0.5, [0.02, 0.01, 0.0]))

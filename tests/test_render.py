@@ -1,6 +1,6 @@
 """Tests of jaxblur.render: the SMP renderer (eqs. 16–20) against a high-fidelity truth,
 its derivatives (block custom_jvp = plain AD, finite differences for every input), the
-evaluation windows, degenerate poses and bad input.
+evaluation patches, degenerate poses and bad input.
 
 Sizes are small on purpose (compile time dominates on CPU): the accuracy checks use the
 canonical 64 × 64 crops, the derivative checks 24 × 24 crops with a 2 mm dot.
@@ -45,7 +45,7 @@ def _crop(camera, D, size, **kw):
     uv = np.asarray(camera.project(jnp.asarray(np.mean(np.asarray(D), axis=0))))
     u0 = int(round(float(uv[0]))) - size // 2
     v0 = int(round(float(uv[1]))) - size // 2
-    return render.make_crop(camera, u0, v0, size, size, **kw)
+    return render.make_ray_grid(camera, u0, v0, size, size, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -91,18 +91,18 @@ def test_fast_model_matches_high_fidelity_truth(
     uv = np.asarray(camera.project(D))
     assert abs(np.linalg.norm(uv[-1] - uv[0]) - blur_px) < 0.35 * blur_px
     r_sub, _ = render.substep_poses(r, D, 32)
-    win = render.window_for(camera, target, render.substep_poses(r, D, 32)[1])
+    win = render.patch_for(camera, target, render.substep_poses(r, D, 32)[1])
     # One crop position per camera (centred on the path's centre): shared compilations.
     at = jnp.asarray([[60.0, -20.0, 1000.0]])
-    fast = fast_render(_crop(camera, at, 64, window=win), target, phot, r, D)
-    truth = truth_render(_crop(camera, at, 64, supersample=8, window=win), target, phot, r, D)
+    fast = fast_render(_crop(camera, at, 64, patch=win), target, phot, r, D)
+    truth = truth_render(_crop(camera, at, 64, supersample=8, patch=win), target, phot, r, D)
     assert float(truth.max()) > BG + 0.5 * CONTRAST  # the dot is there, and inside the crop
     assert float(jnp.max(jnp.abs(truth[jnp.array([0, -1])] - BG))) == 0.0
     err = float(jnp.max(jnp.abs(fast - truth)))
     assert err <= 0.005 * CONTRAST, f"max |fast − truth| = {err:.3f} gray levels"
     if blur_px >= 30.0:
         # One image per moment ghosts the streak: the exposure integration is what passes.
-        ghost = fast_render(_crop(camera, at, 64, window=win), target, phot, r, D, substeps=1)
+        ghost = fast_render(_crop(camera, at, 64, patch=win), target, phot, r, D, substeps=1)
         assert float(jnp.max(jnp.abs(ghost - truth))) > 0.005 * CONTRAST
 
 
@@ -110,16 +110,16 @@ _cov = jax.jit(render.mean_coverage)
 _jac = jax.jit(jax.jacfwd(render.mean_coverage, argnums=(2, 3)))
 
 
-def test_window_equals_every_pixel_including_dot_partly_outside(rig, target):
-    """The windowed evaluation equals the full one, image and Jacobian, for a dot that
-    moves out through the crop's edge (the late windows are clamped to the crop)."""
+def test_patch_equals_every_pixel_including_dot_partly_outside(rig, target):
+    """The evaluation in patches equals the full one, image and Jacobian, for a dot that
+    moves out through the crop's edge (the late patches are clamped to the crop)."""
     r, D = _path(4, 6.0)
     cam = rig.left
     r_sub, D_sub = render.substep_poses(r, D, 2)
-    win = render.window_for(cam, target, D_sub)
+    win = render.patch_for(cam, target, D_sub)
     uv = np.asarray(cam.project(D))
-    full = render.make_crop(cam, int(uv[-1, 0]) - 44, int(uv[-1, 1]) - 24, 48, 48)
-    crop = full.with_window(win)
+    full = render.make_ray_grid(cam, int(uv[-1, 0]) - 44, int(uv[-1, 1]) - 24, 48, 48)
+    crop = full.with_patch(win)
     assert win < 48
     a, b = _cov(full, target, r_sub, D_sub), _cov(crop, target, r_sub, D_sub)
     assert float(jnp.max(a)) > 0.5
@@ -128,7 +128,7 @@ def test_window_equals_every_pixel_including_dot_partly_outside(rig, target):
     Jw, Jf = _jac(crop, target, r_sub, D_sub), _jac(full, target, r_sub, D_sub)
     for x, y in zip(Jw, Jf, strict=True):
         np.testing.assert_allclose(x, y, atol=1e-12, rtol=0)
-    # The public per-sample blocks place the same windows.
+    # The public per-sample blocks place the same patches.
     c1, j1 = jax.jit(render.sample_jacobian)(crop, target, r_sub, D_sub)
     np.testing.assert_allclose(jnp.mean(c1, axis=0), a, atol=1e-14)
     m = r_sub.shape[0]
@@ -139,9 +139,9 @@ def _check_ring(crop, target, r_sub, D_sub, J_ref, at_least: int):
     """The crop's ring holds every partly covered pixel (more than `at_least` of them),
     its Jacobian equals `J_ref`, and a ring of half that count does not (so the
     comparison can fail)."""
-    each = jax.jit(render._coverage_samples, static_argnums=4)(crop, target, r_sub, D_sub, "box")
+    each = jax.jit(render.coverage_samples, static_argnums=4)(crop, target, r_sub, D_sub, "box")
     partly = int(jnp.max(jnp.sum((each > 0) & (each < 1), axis=(1, 2))))
-    assert at_least < partly <= render._ring_size(crop)
+    assert at_least < partly <= render.ring_size(crop)
     for x, y in zip(_jac(crop, target, r_sub, D_sub), J_ref, strict=True):
         np.testing.assert_allclose(x, y, atol=1e-12, rtol=0)
     short = _jac(crop.with_ring(partly // 2), target, r_sub, D_sub)
@@ -151,26 +151,26 @@ def _check_ring(crop, target, r_sub, D_sub, J_ref, at_least: int):
 @pytest.mark.parametrize(("tilt", "supersample"), [((0.25, -0.15), 1), ((1.05, 0.3), 2)])
 def test_ring_holds_every_partly_covered_pixel(rig, target, tilt, supersample):
     """The pose Jacobian is evaluated on each sample's ring of partly covered pixels
-    (`Crop.ring`, sized by `ring_for`): for a dot tilted by 17° and by 62°, and a
+    (`RayGrid.ring`, sized by `ring_for`): for a dot tilted by 17° and by 62°, and a
     supersampled crop, the ring holds them all and the Jacobian equals the full one."""
     r, D = _path(2, 3.0, tilt=tilt)
     cam = rig.left
     r_sub, D_sub = render.substep_poses(r, D, 2)
     full = _crop(cam, D, 48, supersample=supersample)
-    crop = full.with_window(render.window_for(cam, target, D_sub)).with_ring(
+    crop = full.with_patch(render.patch_for(cam, target, D_sub)).with_ring(
         render.ring_for(cam, target, D_sub, supersample=supersample)
     )
-    assert render._ring_size(crop) == crop.ring
+    assert render.ring_size(crop) == crop.ring
     _check_ring(crop, target, r_sub, D_sub, _jac(full, target, r_sub, D_sub), at_least=40)
 
 
 def test_ring_of_a_dot_larger_than_its_crop(rig, target):
-    """Without a window the ring is bounded by the crop's perimeter, whatever the dot's
+    """Without a patch the ring is bounded by the crop's perimeter, whatever the dot's
     size: a 16 × 16 crop inside a dot ~25 px across, against plain AD of the whole crop."""
     r, D = _path(2, 1.0)
     r_sub, D_sub = render.substep_poses(r, D, 2)
     uv = np.asarray(rig.left.project(jnp.mean(D, axis=0)))
-    crop = render.make_crop(rig.left, int(uv[0]) + 2, int(uv[1]) - 8, 16, 16)
+    crop = render.make_ray_grid(rig.left, int(uv[0]) + 2, int(uv[1]) - 8, 16, 16)
     cov = _cov(crop, target, r_sub, D_sub)
     assert float(jnp.min(cov)) < 0.1 and float(jnp.max(cov)) > 0.9  # the edge crosses it
     plain = jax.jit(
@@ -182,12 +182,12 @@ def test_ring_of_a_dot_larger_than_its_crop(rig, target):
     _check_ring(crop, target, r_sub, D_sub, plain(r_sub, D_sub), at_least=10)
 
 
-def test_window_too_small_is_not_the_full_render(rig, target):
-    """Sanity of the test above: a window smaller than the dot does change the image."""
+def test_patch_too_small_is_not_the_full_render(rig, target):
+    """Sanity of the test above: a patch smaller than the dot does change the image."""
     r, D = _path(2, 0.0)
     full = _crop(rig.left, D, 48)
     a = render.mean_coverage(full, target, r, D)
-    b = render.mean_coverage(full.with_window(12), target, r, D)
+    b = render.mean_coverage(full.with_patch(12), target, r, D)
     assert float(jnp.max(jnp.abs(a - b))) > 0.1
 
 
@@ -207,9 +207,9 @@ def small():
     return {"K": K, "dist": dist, "r": r, "D": D, "u0": u0, "v0": v0, "cam": cam}
 
 
-def _small_image(K, dist, r, D, radius, bg, contrast, sigma, u0, v0, window=None):
+def _small_image(K, dist, r, D, radius, bg, contrast, sigma, u0, v0, patch=None):
     cam = Camera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], 0.0, dist)
-    crop = render.make_crop(cam, u0, v0, SMALL, SMALL, window=window)
+    crop = render.make_ray_grid(cam, u0, v0, SMALL, SMALL, patch=patch)
     tg = render.DotTarget(radius)
     ph = render.Photometry(bg, contrast, sigma)
     return render.render_smp(crop, tg, ph, r, D, substeps=2, psf_radius=2)
@@ -218,7 +218,7 @@ def _small_image(K, dist, r, D, radius, bg, contrast, sigma, u0, v0, window=None
 def test_block_jacobian_equals_plain_ad(small):
     """mean_coverage's custom_jvp (closed-form per-sample blocks) = plain forward- and
     reverse-mode AD through sharp_coverage, to 1e-9."""
-    crop = render.make_crop(small["cam"], small["u0"], small["v0"], SMALL, SMALL)
+    crop = render.make_ray_grid(small["cam"], small["u0"], small["v0"], SMALL, SMALL)
     tg = render.DotTarget(2.0)
     r_sub, D_sub = render.substep_poses(small["r"], small["D"], 2)
 
@@ -238,8 +238,8 @@ def test_block_jacobian_equals_plain_ad(small):
 
 
 def test_gradients_poses(small):
-    """Poses, through the windowed block custom_jvp, with a PSF of variance 0.7 px²."""
-    crop = render.make_crop(small["cam"], small["u0"], small["v0"], SMALL, SMALL, window=16)
+    """Poses, through the block custom_jvp evaluated in patches, with a PSF of variance 0.7 px²."""
+    crop = render.make_ray_grid(small["cam"], small["u0"], small["v0"], SMALL, SMALL, patch=16)
     tg = render.DotTarget(2.0)
     ph = render.Photometry(BG, CONTRAST, 0.7)
     f = jax.jit(lambda r, D: render.render_smp(crop, tg, ph, r, D, substeps=2, psf_radius=2))
@@ -282,7 +282,7 @@ CENTRE = (936, 516)
 
 @pytest.fixture(scope="module")
 def centre_crop(rig):
-    return render.make_crop(rig.left, *CENTRE, 48, 48, window=40)
+    return render.make_ray_grid(rig.left, *CENTRE, 48, 48, patch=40)
 
 
 def test_psf_kernel_is_the_binomial_and_blurs_as_opencv():
@@ -331,7 +331,7 @@ def test_dot_almost_edge_on(rig, centre_crop, target, deg, rtol):
     r = r.at[:, 2].set(0.0)
     r_sub, D_sub = render.substep_poses(r, D, 2)
     cov = _cov(centre_crop, target, r_sub, D_sub)
-    fine = render.make_crop(rig.left, *CENTRE, 48, 48, supersample=8, window=40)
+    fine = render.make_ray_grid(rig.left, *CENTRE, 48, 48, supersample=8, patch=40)
     truth = render.mean_coverage(fine, target, r_sub, D_sub, edge="hard")
     assert 0.0 < float(jnp.sum(truth)) <= float(jnp.sum(cov))
     np.testing.assert_allclose(float(jnp.sum(cov)), float(jnp.sum(truth)), rtol=rtol)
@@ -363,14 +363,14 @@ def test_bad_input_is_a_clear_error(rig, target):
     with pytest.raises(ValueError, match="polarity"):
         render.DotTarget(5.0, "grey")
     with pytest.raises(ValueError, match="positive size"):
-        render.make_crop(rig.left, 0, 0, 0, 16)
+        render.make_ray_grid(rig.left, 0, 0, 0, 16)
     with pytest.raises(ValueError, match="positive size"):
-        render.make_crop(rig.left, 0, 0, 16, -1)
+        render.make_ray_grid(rig.left, 0, 0, 16, -1)
     with pytest.raises(ValueError, match="supersample"):
-        render.make_crop(rig.left, 0, 0, 16, 16, supersample=0)
-    crop = render.make_crop(rig.left, 950, 530, 8, 8)
-    with pytest.raises(ValueError, match="window"):
-        crop.with_window(0)
+        render.make_ray_grid(rig.left, 0, 0, 16, 16, supersample=0)
+    crop = render.make_ray_grid(rig.left, 950, 530, 8, 8)
+    with pytest.raises(ValueError, match="patch"):
+        crop.with_patch(0)
     r, D = jnp.zeros((1, 3)), jnp.array([[0.0, 0.0, 1000.0]])
     with pytest.raises(ValueError, match="edge"):
         render.sharp_coverage(crop, target, r[0], D[0], edge="soft")

@@ -17,14 +17,16 @@ import numpy as np
 import pytest
 
 from jaxblur import cli, io, synth
-from jaxblur.render import DotTarget, Photometry, make_crop, mean_coverage, render_smp
+from jaxblur.render import DotTarget, Photometry, make_ray_grid, mean_coverage, render_smp
 from jaxblur.rotation import euler_to_matrix
 
 SEED = 7
 BLUR = 10.0
 
 # The references are jitted: op by op, they cost ~10 s of dispatch on a 2-core machine.
-_make_crop = jax.jit(make_crop, static_argnums=(1, 2, 3, 4), static_argnames=("supersample",))
+_make_ray_grid = jax.jit(
+    make_ray_grid, static_argnums=(1, 2, 3, 4), static_argnames=("supersample",)
+)
 
 
 @jax.jit
@@ -131,7 +133,7 @@ def test_kernel_is_renders_hard_edge(rig):
     tr = synth.random_path(np.random.default_rng(1), 16, 6.0, rig)
     u0, v0, w, h = _crop_of(rig, tr)
     hifi = synth.render_path_crop(rig.left, tr.path, u0, v0, w, h, time_samples=8, supersample=3)
-    crop = _make_crop(rig.left, u0, v0, w, h, supersample=3)
+    crop = _make_ray_grid(rig.left, u0, v0, w, h, supersample=3)
     r, D = tr.path.pose((jnp.arange(8) + 0.5) / 8)
     ref = _hard_reference(crop, r, D)
     np.testing.assert_allclose(np.asarray(hifi), np.asarray(ref), atol=1e-12)
@@ -170,7 +172,7 @@ def test_high_fidelity_render_is_close_to_but_not_the_fit_model(rig):
     tr = synth.random_path(np.random.default_rng(5), 16, BLUR, rig)
     u0, v0, w, h = _crop_of(rig, tr)
     hifi = 180.0 * np.asarray(synth.render_path_crop(rig.left, tr.path, u0, v0, w, h))
-    fast = _fit_model(_make_crop(rig.left, u0, v0, w, h), tr.r, tr.D)
+    fast = _fit_model(_make_ray_grid(rig.left, u0, v0, w, h), tr.r, tr.D)
     d = hifi - np.asarray(fast)
     rms = float(np.sqrt(np.mean(d**2)))
     assert rms <= 0.005 * 180.0
