@@ -42,8 +42,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from . import relax
 from .camera import Camera
-from .render import RayGrid, intersect_plane
-from .rotation import euler_to_matrix
+from .render import RayGrid, intersect_plane, pmp_coordinates
 
 __all__ = [
     "BlurOperator",
@@ -231,21 +230,11 @@ def pmp_operator(
     B(u) = 1/N Σ_i I₀(H_i u) with H_i = H_ref · H_i⁻¹ the plane homographies between moment i
     and the reference moment (default the middle one), applied to pixel coordinates as the
     PMP model does (no lens distortion); I₀ is bilinearly interpolated, 0 outside the crop.
-    The same construction as ``jaxblur.render.pmp_image``.
+    The same warps as ``jaxblur.render.pmp_image`` (``jaxblur.render.pmp_coordinates``).
     """
-    r, D = jnp.asarray(r), jnp.asarray(D)
-    n = r.shape[0]
-    ref = n // 2 if reference is None else int(reference)
-    H_ref = camera.plane_homography(euler_to_matrix(r[ref]), D[ref])
-    uv = crop.pixel_centres()
-    uvh = jnp.concatenate([uv, jnp.ones_like(uv[..., :1])], axis=-1)
-
-    def warp(ri, Di):
-        Hi = camera.plane_homography(euler_to_matrix(ri), Di)
-        x = uvh @ (H_ref @ jnp.linalg.inv(Hi)).T
-        return x[..., :2] / x[..., 2:3] - jnp.array([crop.u0, crop.v0], dtype=x.dtype)
-
-    local = np.asarray(jax.vmap(warp)(r, D))  # (N, H, W, 2)
+    _, local = pmp_coordinates(crop, camera, r, D, reference=reference)
+    local = np.asarray(local)  # (N, H, W, 2)
+    n = local.shape[0]
     h, w = crop.shape
     coords = np.moveaxis(local, 0, 2).reshape(h * w, n, 2)
     rows, cols, vals = _bilinear_entries(coords, np.ones(coords.shape[:2], bool), (h, w), 1 / n)

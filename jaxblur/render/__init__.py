@@ -15,7 +15,7 @@ One file per concept:
 
 from .coverage import intersect_plane, pixel_coverage, sharp_coverage
 from .exposure import moment_times, sample_matrix, substep_poses, substeps_for
-from .pmp import pmp_image
+from .pmp import pmp_coordinates, pmp_image
 from .rays import RayGrid, make_ray_grid, patch_for, patch_shape, ring_for, ring_size
 from .smp import (
     blurred_image,
@@ -54,5 +54,6 @@ __all__ = [
     "sharp_image",
     "blurred_image",
     "render_smp",
+    "pmp_coordinates",
     "pmp_image",
 ]

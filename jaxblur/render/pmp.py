@@ -17,7 +17,7 @@ from .coverage import sharp_coverage
 from .rays import RayGrid
 from .target import DotTarget, Photometry
 
-__all__ = ["pmp_image"]
+__all__ = ["pmp_coordinates", "pmp_image"]
 
 
 def _bilinear(img, uv):
@@ -43,6 +43,39 @@ def _bilinear(img, uv):
     return out
 
 
+def pmp_coordinates(
+    grid: RayGrid,
+    camera: Camera,
+    r: Float[ArrayLike, "N 3"],
+    D: Float[ArrayLike, "N 3"],
+    *,
+    reference: int | None = None,
+) -> tuple[int, Float[Array, "N H W 2"]]:
+    """Where the PMP model (eqs. 12–15) reads the reference image for each moment and pixel.
+
+    Returns the reference moment (default the middle one) and, for moment i, the crop's
+    pixel centres mapped by H_ref · H_i⁻¹, the plane-induced homographies (eq. 22–23)
+    between moment i's image and the reference image, applied directly to the (distorted)
+    pixel coordinates as the PMP model does; as (column, row) from the crop's corner.
+    """
+    r = jnp.asarray(r)
+    D = jnp.asarray(D)
+    n = r.shape[0]
+    ref = n // 2 if reference is None else int(reference)
+    H_ref = camera.plane_homography(euler_to_matrix(r[ref]), D[ref])
+    uv = grid.pixel_centres()
+    uvh = jnp.concatenate([uv, jnp.ones_like(uv[..., :1])], axis=-1)
+
+    def warp(ri, Di):
+        Hi = camera.plane_homography(euler_to_matrix(ri), Di)
+        H = H_ref @ jnp.linalg.inv(Hi)  # moment i's pixels → reference pixels
+        x = uvh @ H.T
+        x = x[..., :2] / x[..., 2:3]
+        return x - jnp.array([grid.u0, grid.v0], dtype=x.dtype)
+
+    return ref, jax.vmap(warp)(r, D)
+
+
 def pmp_image(
     grid: RayGrid,
     camera: Camera,
@@ -59,24 +92,12 @@ def pmp_image(
     I_0 is the sharp image at the reference moment (default the middle one), rendered by
     the same g; H_i is the plane-induced homography (eq. 22–23) from moment i's image to
     the reference image, applied directly to the (distorted) pixel coordinates, as the
-    PMP model does: it ignores lens distortion, which is where it differs from SMP.
+    PMP model does (`pmp_coordinates`): it ignores lens distortion, which is where it
+    differs from SMP.
     """
     r = jnp.asarray(r)
     D = jnp.asarray(D)
-    n = r.shape[0]
-    ref = n // 2 if reference is None else int(reference)
+    ref, local = pmp_coordinates(grid, camera, r, D, reference=reference)
     cov0 = sharp_coverage(grid, target, r[ref], D[ref])
-    H_ref = camera.plane_homography(euler_to_matrix(r[ref]), D[ref])
-    uv = grid.pixel_centres()
-    uvh = jnp.concatenate([uv, jnp.ones_like(uv[..., :1])], axis=-1)
-
-    def warp(ri, Di):
-        Hi = camera.plane_homography(euler_to_matrix(ri), Di)
-        H = H_ref @ jnp.linalg.inv(Hi)  # moment i's pixels → reference pixels
-        x = uvh @ H.T
-        x = x[..., :2] / x[..., 2:3]
-        local = x - jnp.array([grid.u0, grid.v0], dtype=x.dtype)
-        return _bilinear(cov0, local)
-
-    cov = jnp.mean(jax.vmap(warp)(r, D), axis=0)
+    cov = jnp.mean(jax.vmap(lambda x: _bilinear(cov0, x))(local), axis=0)
     return photometry.apply(cov, psf_radius)
