@@ -373,6 +373,14 @@ class StereoRig(eqx.Module):
     def cameras(self) -> tuple[Camera, Camera]:
         return (self.left, self.right)
 
+    def relative_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """(R, T) with X_right_cam = R · X_left_cam + T, as NumPy float64 arrays: the
+        ``cv2.stereoCalibrate`` pair of `from_opencv`, whatever the rig's world frame."""
+        Rl, tl = np.asarray(self.left.R, float), np.asarray(self.left.t, float)
+        Rr, tr = np.asarray(self.right.R, float), np.asarray(self.right.t, float)
+        R = Rr @ Rl.T
+        return R, tr - R @ tl
+
     def project(
         self, X: Float[ArrayLike, "*batch 3"]
     ) -> tuple[Float[Array, "*batch 2"], Float[Array, "*batch 2"]]:

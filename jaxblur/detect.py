@@ -392,18 +392,10 @@ def crop_window(blob: Blob, image_shape: tuple[int, int], margin_px: int = 6) ->
 # ----------------------------------------------------------------------------- stereo
 
 
-def _relative_pose(rig: StereoRig) -> tuple[np.ndarray, np.ndarray]:
-    """(R, T) with X_right_cam = R · X_left_cam + T, whatever the rig's world frame is."""
-    Rl, tl = np.asarray(rig.left.R, float), np.asarray(rig.left.t, float)
-    Rr, tr = np.asarray(rig.right.R, float), np.asarray(rig.right.t, float)
-    R = Rr @ Rl.T
-    return R, tr - R @ tl
-
-
 def essential_matrix(rig: StereoRig) -> Float[np.ndarray, "3 3"]:
     """E = [T]× R for X_right = R X_left + T (cv2.stereoCalibrate's E): x_rᵀ E x_l = 0 for the
     undistorted normalised homogeneous coordinates of one point in both cameras."""
-    R, T = _relative_pose(rig)
+    R, T = rig.relative_pose()
     return np.asarray(skew(T), float) @ R
 
 

@@ -170,14 +170,6 @@ def load_calibration(path: str | os.PathLike) -> StereoRig:
     return StereoRig.from_opencv(K1, D1, K2, D2, R, T, (int(size[0]), int(size[1])))
 
 
-def _relative_pose(rig: StereoRig) -> tuple[np.ndarray, np.ndarray]:
-    """(R, T) with X_right = R X_left + T, whatever the rig's world frame."""
-    Rl, tl = np.asarray(rig.left.R, float), np.asarray(rig.left.t, float)
-    Rr, tr = np.asarray(rig.right.R, float), np.asarray(rig.right.t, float)
-    R = Rr @ Rl.T
-    return R, tr - R @ tl
-
-
 def save_calibration(path: str | os.PathLike, rig: StereoRig) -> None:
     """Write `rig` as the capture folder's calibration.yaml (OpenCV FileStorage YAML).
 
@@ -187,7 +179,7 @@ def save_calibration(path: str | os.PathLike, rig: StereoRig) -> None:
     path = Path(path)
     if rig.image_size is None:
         raise CaptureError(f"{path}: the rig has no image_size to write")
-    R, T = _relative_pose(rig)
+    R, T = rig.relative_pose()
     K1, D1 = np.asarray(rig.left.K, float), np.asarray(rig.left.dist, float)
     K2, D2 = np.asarray(rig.right.K, float), np.asarray(rig.right.dist, float)
     for key, a in (("K1", K1), ("D1", D1), ("K2", K2), ("D2", D2), ("R", R), ("T", T)):

@@ -132,6 +132,27 @@ def test_triangulate_nan_when_ray_cannot_be_recovered():
     assert np.all(np.isfinite(X[0])) and np.all(np.isnan(X[1]))
 
 
+def test_relative_pose_is_the_stereo_calibration_pair():
+    """`StereoRig.relative_pose` gives back `from_opencv`'s (R, T), also once the rig's world
+    frame is moved off the left camera (X_w' = Q X_w + s)."""
+    c = canonical_opencv()
+    rig = canonical_rig()
+    R, T = rig.relative_pose()
+    np.testing.assert_allclose(R, c["R"], atol=1e-12)
+    np.testing.assert_allclose(T, c["T"], atol=1e-9)
+    Q, _ = cv2.Rodrigues(np.array([0.3, -0.2, 0.5]))
+    s = np.array([40.0, -25.0, 700.0])
+
+    def moved(cam):  # X_c = R_c X_w + t_c = (R_c Qᵀ) X_w' + (t_c − R_c Qᵀ s)
+        K, dist, rvec, tvec = cam.to_opencv()
+        Rc = rodrigues_to_matrix(rvec) @ Q.T
+        return Camera.from_opencv(K, dist, cv2.Rodrigues(np.asarray(Rc))[0], tvec - Rc @ s)
+
+    R2, T2 = StereoRig(moved(rig.left), moved(rig.right)).relative_pose()
+    np.testing.assert_allclose(R2, c["R"], atol=1e-12)
+    np.testing.assert_allclose(T2, c["T"], atol=1e-9)
+
+
 def test_pixel_rays_pass_through_the_points():
     c = canonical_opencv()
     rig = canonical_rig()

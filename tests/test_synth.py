@@ -62,7 +62,7 @@ def test_canonical_rig_geometry():
     np.testing.assert_allclose(axis, [-math.sin(math.radians(12)), 0, math.cos(math.radians(12))])
     # cv2.stereoCalibrate's convention: X_right = R X_left + T.
     X = np.array([40.0, -30.0, 1000.0])
-    R, T = io._relative_pose(rig)
+    R, T = rig.relative_pose()
     np.testing.assert_allclose(R @ X + T, np.asarray(rig.right.world_to_camera(X)), atol=1e-9)
     # A point ≈ 1 m in front, between the two axes, is seen well inside both images.
     for uv in rig.project(jnp.array([40.0, 0.0, 1000.0])):
