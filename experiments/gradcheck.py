@@ -51,7 +51,14 @@ from jax.test_util import check_grads
 from jaxblur.camera import Camera
 from jaxblur.fit import FitConfig, prepare_problem, solve
 from jaxblur.io import load_capture
-from jaxblur.render import DotTarget, Photometry, make_ray_grid, render_smp, substeps_for
+from jaxblur.render import (
+    DotTarget,
+    Photometry,
+    make_ray_grid,
+    moment_times,
+    render_smp,
+    substeps_for,
+)
 from jaxblur.rotation import matrix_to_rodrigues, rodrigues_to_matrix
 from jaxblur.synth import canonical_rig, synthesize
 
@@ -65,7 +72,7 @@ def renderer_problem(moments: int = 4, size: int = 40):
     """A small scene: the canonical right camera (distorted, rotated, translated), a dot
     at ≈ 1 m moving ≈ 4 px and tilting over `moments` moments, in a `size`² crop."""
     cam = canonical_rig(0).right
-    t = (np.arange(moments) + 0.5) / moments
+    t = moment_times(moments)
     D = np.stack([30.0 + 1.5 * t, 20.0 - 0.8 * t, 1000.0 + 2.0 * t], axis=-1)
     r = np.stack([0.25 + 0.1 * t, -0.15 + 0.05 * t, 0.1 * t], axis=-1)
     uv = np.asarray(cam.project(jnp.asarray(D))).mean(axis=0)

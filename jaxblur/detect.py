@@ -33,6 +33,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Float
 
 from .camera import StereoRig
+from .render import moment_times
 from .rotation import skew
 
 __all__ = [
@@ -621,7 +622,7 @@ def initial_path(
     if not radius_mm > 0:
         raise ValueError(f"`radius_mm` must be positive, got {radius_mm}")
     P = _pairing(rig, blob_left, blob_right, pairing_tol_px)
-    t = (np.arange(1, int(moments) + 1) - 0.5) / int(moments)
+    t = moment_times(int(moments))
     D = P[0] + t[:, None] * (P[1] - P[0])
     mid = 0.5 * (P[0] + P[1])
     views = [mid - np.asarray(cam.center, float) for cam in rig.cameras]
