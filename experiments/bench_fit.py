@@ -83,7 +83,7 @@ def canonical_problems(folder: Path, seed: int, blur: float, moments: int, n_tar
         d = [np.linalg.norm(np.asarray(s["left_px"]) - t.left.centroid) for s in truth["targets"]]
         k = int(np.argmin(d))
         true_paths.append(np.array([m["D_mm"] for m in truth["targets"][k]["moments"]]))
-    return true_paths, out, prep.substeps, size, preps["default"]
+    return true_paths, out, prep.sizes.substeps, size, preps["default"]
 
 
 # ----------------------------------------------------------------------------- NumPy port
