@@ -274,8 +274,7 @@ def _camera_image_jvp(c, primals, tangents):
     # The image's Jacobian with respect to z, dense (H, W, P), as the primal part of the
     # rule: `jax.linearize` (at every LM step) then keeps this small matrix instead of the
     # renderer's per-sample Jacobians, and the damped solves and the trust region's
-    # predictions are plain products with it (24 → 16 ms an LM step at 15 px of blur when
-    # it replaced the renderer's dense planes in the loop state). The coverage's columns
+    # predictions are plain products with it (docs/design/rendering.md). The coverage's columns
     # come from `render.mean_coverage_jacobian` along the sub-poses' derivatives (the
     # path model's Jacobian, M × 6 × P); the photometry is chained here as
     # `_camera_model` applies it.
@@ -590,7 +589,7 @@ def without_offsets(problem: FitProblem) -> FitProblem:
 
     Crop offsets are static metadata that the fit never reads (the rays are already
     computed), but as static fields they key the jit cache: left in, every dot at a new
-    place in the image would recompile the whole fit (~15 s on 2 CPU cores).
+    place in the image would recompile the whole fit.
     """
     return dataclasses.replace(
         problem, crops=tuple(dataclasses.replace(c, u0=0, v0=0) for c in problem.crops)
