@@ -11,9 +11,9 @@ import jax
 import jax.numpy as jnp
 import jax.tree_util as jtu
 
-from .results import RESULTS, RelaxSolution, is_static_number
+from .results import RESULTS, RelaxSolution, Sweep, all_finite, is_static_number
 
-__all__ = ["iterate", "iterate_columns", "finish"]
+__all__ = ["iterate", "iterate_columns", "finish", "run", "run_residual", "row_sweep"]
 
 
 # A residual that grew by this factor over its start (plus ||b||, so that x0 = exact solution
@@ -152,3 +152,104 @@ def finish(
     if throw:
         x = result.error_if(x, result != RESULTS.successful)
     return RelaxSolution(value=x, result=result, stats=stats)
+
+
+def run(
+    step,
+    norms,
+    carry0,
+    *,
+    key,
+    scale,
+    omega,
+    inputs_finite,
+    max_steps,
+    rtol,
+    atol,
+    record,
+    throw,
+    value=None,
+    columns=False,
+) -> RelaxSolution:
+    """Iterate ``step`` from ``carry0`` (:func:`iterate`) and judge the outcome (:func:`finish`).
+
+    ``value`` picks the iterate x out of a carry (by default the carry is x). With
+    ``columns=True`` the carry holds independent solves along its last axis
+    (:func:`iterate_columns`); ``omega`` and ``scale`` then hold one entry per column, and the
+    status and stats are judged per column, which becomes the leading axis of the solution.
+    """
+    loop = iterate_columns if columns else iterate
+    carry, num_steps, hist = loop(
+        step,
+        norms,
+        carry0,
+        max_steps=max_steps,
+        rtol=rtol,
+        atol=atol,
+        scale=scale,
+        key=key,
+        record=record,
+    )
+
+    def judge(x, n_final, n_start, hist, num_steps, omega, scale):
+        return finish(
+            x,
+            n_final,
+            n_start,
+            hist,
+            num_steps,
+            key=key,
+            omega=omega,
+            inputs_finite=inputs_finite,
+            scale=scale,
+            rtol=rtol,
+            atol=atol,
+            throw=throw,
+        )
+
+    if columns:
+        # The bookkeeping (status, stats) is per column: vmap it, column axis last → first.
+        judge = jax.vmap(judge, in_axes=(-1, 0, 0, 0, 0, 0, 0))
+    x = carry if value is None else value(carry)
+    return judge(x, norms(carry), norms(carry0), hist, num_steps, omega, scale)
+
+
+def run_residual(A, b, x0, omega, step, *, max_steps, rtol, atol, record, throw) -> RelaxSolution:
+    """:func:`run` for a ``step`` on the iterate x of ``A x = b``, measured (stopping rule and
+    status) by the residual ``||b − A x||`` against ``||b||``."""
+
+    def norms(x):
+        return {"residual_norm": jnp.linalg.norm(b - A @ x)}
+
+    return run(
+        step,
+        norms,
+        x0,
+        key="residual_norm",
+        scale=jnp.linalg.norm(b),
+        omega=omega,
+        inputs_finite=all_finite(A, b, x0, omega),
+        max_steps=max_steps,
+        rtol=rtol,
+        atol=atol,
+        record=record,
+        throw=throw,
+    )
+
+
+def row_sweep(update, rows: int, sweep: Sweep):
+    """One step of a row-action method: ``x ← update(i, x)`` for the rows i = 0 … rows − 1 in
+    order (``"forward"``), in reverse (``"backward"``), or forward then backward
+    (``"symmetric"``, counted as one step), as a ``lax.fori_loop``."""
+
+    def visit(x, backward: bool):
+        def one(k, x):
+            return update(rows - 1 - k if backward else k, x)
+
+        return jax.lax.fori_loop(0, rows, one, x)
+
+    if sweep == "forward":
+        return lambda x: visit(x, False)
+    if sweep == "backward":
+        return lambda x: visit(x, True)
+    return lambda x: visit(visit(x, False), True)

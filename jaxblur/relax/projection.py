@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .iteration import finish, iterate, iterate_columns
+from .iteration import row_sweep, run, run_residual
 from .results import (
     RelaxSolution,
     Sweep,
@@ -168,13 +168,35 @@ def _sirt_core(R, RT, y, x0, d, omega, *, max_steps, rtol, atol, record, throw):
         finite = all_finite(R, y, x0, d, omega)
     if d is None:
         d = column_sq_norms(R, x_struct)
-    # Unseen unknowns (zero columns) get no update rather than a division by zero.
+    init, step, norms = _sirt_steps(forward, rmv, y, d, omega, jnp.linalg.norm)
+    return run(
+        step,
+        norms,
+        init(x0),
+        value=lambda carry: carry[0],
+        key="normal_residual_norm",
+        scale=jnp.linalg.norm(rmv(y)),
+        omega=omega,
+        inputs_finite=finite,
+        max_steps=max_steps,
+        rtol=rtol,
+        atol=atol,
+        record=record,
+        throw=throw,
+    )
+
+
+def _sirt_steps(forward, transpose, y, d, omega, norm):
+    """SIRT's sweep (eq. 11) on a carry (x, y − R x, Rᵀ(y − R x)): ``init(x)`` makes the carry,
+    ``step`` updates x by ω D⁻¹ Rᵀ(y − R x) with D = diag(d), ``norms`` measures both
+    residuals with ``norm``. Unseen unknowns (zero columns, d = 0) get no update rather than
+    a division by zero."""
     safe = d > 0
     dinv = jnp.where(safe, 1 / jnp.where(safe, d, 1), 0)
 
     def init(x):
         r = y - forward(x)
-        return x, r, rmv(r)
+        return x, r, transpose(r)
 
     def step(carry):
         x, _, g = carry
@@ -182,36 +204,9 @@ def _sirt_core(R, RT, y, x0, d, omega, *, max_steps, rtol, atol, record, throw):
 
     def norms(carry):
         _, r, g = carry
-        return {"normal_residual_norm": jnp.linalg.norm(g), "residual_norm": jnp.linalg.norm(r)}
+        return {"normal_residual_norm": norm(g), "residual_norm": norm(r)}
 
-    carry0 = init(x0)
-    scale = jnp.linalg.norm(rmv(y))
-    key = "normal_residual_norm"
-    carry, num_steps, hist = iterate(
-        step,
-        norms,
-        carry0,
-        max_steps=max_steps,
-        rtol=rtol,
-        atol=atol,
-        scale=scale,
-        key=key,
-        record=record,
-    )
-    return finish(
-        carry[0],
-        norms(carry),
-        norms(carry0),
-        hist,
-        num_steps,
-        key=key,
-        omega=omega,
-        inputs_finite=finite,
-        scale=scale,
-        rtol=rtol,
-        atol=atol,
-        throw=throw,
-    )
+    return init, step, norms
 
 
 def sirt_factors(
@@ -295,60 +290,27 @@ def _sirt_factors_core(R, RT, y, x0, d, omegas, *, max_steps, rtol, atol, record
         def RT(r):
             return transpose(r)[0]
 
-    safe = d > 0
-    dinv = jnp.where(safe, 1 / jnp.where(safe, d, 1), 0)[..., None]
     yc = y[..., None]
 
     def column_norms(a):  # jnp.linalg.norm of each factor's array
         return jnp.sqrt(jnp.sum(a * a, axis=tuple(range(a.ndim - 1))))
 
-    def init(x):
-        r = yc - R(x)
-        return x, r, RT(r)
-
-    def step(carry):
-        x, _, g = carry
-        return init(x + omegas * dinv * g)
-
-    def norms(carry):
-        _, r, g = carry
-        return {"normal_residual_norm": column_norms(g), "residual_norm": column_norms(r)}
-
-    carry0 = init(x0)
-    scale = column_norms(RT(jnp.broadcast_to(yc, y.shape + (f,))))
-    key = "normal_residual_norm"
-    carry, num_steps, hist = iterate_columns(
+    init, step, norms = _sirt_steps(R, RT, yc, d[..., None], omegas, column_norms)
+    return run(
         step,
         norms,
-        carry0,
+        init(x0),
+        value=lambda carry: carry[0],
+        columns=True,
+        key="normal_residual_norm",
+        scale=column_norms(RT(jnp.broadcast_to(yc, y.shape + (f,)))),
+        omega=omegas,
+        inputs_finite=all_finite(y, x0, d, omegas),
         max_steps=max_steps,
         rtol=rtol,
         atol=atol,
-        scale=scale,
-        key=key,
         record=record,
-    )
-    finite = all_finite(y, x0, d, omegas)
-
-    def judge(x, n_final, n_start, hist, num_steps, omega, scale):
-        return finish(
-            x,
-            n_final,
-            n_start,
-            hist,
-            num_steps,
-            key=key,
-            omega=omega,
-            inputs_finite=finite,
-            scale=scale,
-            rtol=rtol,
-            atol=atol,
-            throw=throw,
-        )
-
-    # The bookkeeping (status, stats) is per factor: vmap it, factor axis last → first.
-    return jax.vmap(judge, in_axes=(-1, 0, 0, 0, 0, 0, 0))(
-        carry[0], norms(carry), norms(carry0), hist, num_steps, omegas, scale
+        throw=throw,
     )
 
 
@@ -401,52 +363,24 @@ def kaczmarz(
 
 @eqx.filter_jit
 def _kaczmarz_core(R, y, x0, omega, *, sweep, max_steps, rtol, atol, record, throw):
-    m = R.shape[0]
     row_sq = jnp.sum(R * R, axis=1)
     safe = row_sq > 0
     inv_row_sq = jnp.where(safe, 1 / jnp.where(safe, row_sq, 1), 0)
 
-    def rows(x, backward: bool):
-        def one(k, x):
-            s = m - 1 - k if backward else k
-            r_s = R[s]
-            return x + (omega * (y[s] - r_s @ x) * inv_row_sq[s]) * r_s
+    def update(s, x):
+        r_s = R[s]
+        return x + (omega * (y[s] - r_s @ x) * inv_row_sq[s]) * r_s
 
-        return jax.lax.fori_loop(0, m, one, x)
-
-    if sweep == "forward":
-        step = lambda x: rows(x, False)  # noqa: E731
-    elif sweep == "backward":
-        step = lambda x: rows(x, True)  # noqa: E731
-    else:
-        step = lambda x: rows(rows(x, False), True)  # noqa: E731
-
-    def norms(x):
-        return {"residual_norm": jnp.linalg.norm(y - R @ x)}
-
-    scale = jnp.linalg.norm(y)
-    x, num_steps, hist = iterate(
-        step,
-        norms,
+    step = row_sweep(update, R.shape[0], sweep)
+    return run_residual(
+        R,
+        y,
         x0,
+        omega,
+        step,
         max_steps=max_steps,
         rtol=rtol,
         atol=atol,
-        scale=scale,
-        key="residual_norm",
         record=record,
-    )
-    return finish(
-        x,
-        norms(x),
-        norms(x0),
-        hist,
-        num_steps,
-        key="residual_norm",
-        omega=omega,
-        inputs_finite=all_finite(R, y, x0, omega),
-        scale=scale,
-        rtol=rtol,
-        atol=atol,
         throw=throw,
     )

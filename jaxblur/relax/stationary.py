@@ -1,16 +1,14 @@
 """Jacobi, Gauss–Seidel, SOR and SSOR on a square matrix (paper eqs. 3, 4, 7–9)."""
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
-from .iteration import finish, iterate
+from .iteration import row_sweep, run_residual
 from .results import (
     RelaxSolution,
     Sweep,
-    all_finite,
     as_shaped,
     check_omega,
     check_steps,
@@ -39,38 +37,6 @@ def _square_system(name, A, b, x0, omega):
         if rows.size:
             raise ValueError(msg[:-1] + f", in row {int(rows[0])}.")
     return A, b, x0, d, dtype
-
-
-def _run_square(A, b, x0, omega, sweep_fn, *, max_steps, rtol, atol, record, throw):
-    def norms(x):
-        return {"residual_norm": jnp.linalg.norm(b - A @ x)}
-
-    scale = jnp.linalg.norm(b)
-    x, num_steps, hist = iterate(
-        sweep_fn,
-        norms,
-        x0,
-        max_steps=max_steps,
-        rtol=rtol,
-        atol=atol,
-        scale=scale,
-        key="residual_norm",
-        record=record,
-    )
-    return finish(
-        x,
-        norms(x),
-        norms(x0),
-        hist,
-        num_steps,
-        key="residual_norm",
-        omega=omega,
-        inputs_finite=all_finite(A, b, x0, omega),
-        scale=scale,
-        rtol=rtol,
-        atol=atol,
-        throw=throw,
-    )
 
 
 def jacobi(
@@ -106,20 +72,11 @@ def _sor_sweep(A, b, d, omega, sweep: Sweep):
     rows vectorise over the batch (measured on the 256-unknown Poisson problem). Reverse-mode
     differentiation stores one iterate per row, O(n²) memory per sweep.
     """
-    n = A.shape[0]
 
-    def rows(x, backward: bool):
-        def one(k, x):
-            i = n - 1 - k if backward else k
-            return x.at[i].add(omega * (b[i] - A[i] @ x) / d[i])
+    def update(i, x):
+        return x.at[i].add(omega * (b[i] - A[i] @ x) / d[i])
 
-        return jax.lax.fori_loop(0, n, one, x)
-
-    if sweep == "forward":
-        return lambda x: rows(x, False)
-    if sweep == "backward":
-        return lambda x: rows(x, True)
-    return lambda x: rows(rows(x, False), True)
+    return row_sweep(update, A.shape[0], sweep)
 
 
 def sor(
@@ -180,7 +137,7 @@ def _square_core(A, b, x0, d, omega, *, jacobi, sweep, max_steps, rtol, atol, re
 
     else:
         step = _sor_sweep(A, b, d, omega, sweep)
-    return _run_square(
+    return run_residual(
         A,
         b,
         x0,
