@@ -455,13 +455,16 @@ def epipolar_distance(
     return np.where(np.isfinite(d), d, np.inf)
 
 
-def _triangulate_np(rig: StereoRig, uv_left, uv_right) -> np.ndarray:
+def triangulate_np(rig: StereoRig, uv_left, uv_right) -> np.ndarray:
+    """`StereoRig.triangulate` of pixel pairs (n, 2) as NumPy (n, 3) mm, compiled once per
+    size class (the points padded to a power of two)."""
     ul, n = _padded(np.asarray(uv_left, float).reshape(-1, 2))
     ur, _ = _padded(np.asarray(uv_right, float).reshape(-1, 2))
     return np.asarray(_triangulate_jit(rig, ul, ur), float)[:n]
 
 
-def _depths(rig: StereoRig, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def depths(rig: StereoRig, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The depths (mm) of world points X in the left and in the right camera."""
     return np.asarray(rig.left.depth(X), float), np.asarray(rig.right.depth(X), float)
 
 
@@ -470,7 +473,7 @@ def _size_ratio(rig: StereoRig, bl: Blob, br: Blob, X, radius_mm: float | None) 
     camera). Expected: f · radius_mm / depth."""
     if radius_mm is None:
         return float("nan")
-    zl, zr = _depths(rig, X)
+    zl, zr = depths(rig, X)
     fl = math.sqrt(float(rig.left.fx) * float(rig.left.fy))
     fr = math.sqrt(float(rig.right.fx) * float(rig.right.fy))
     return 0.5 * (bl.radius_px / (fl * radius_mm / zl) + br.radius_px / (fr * radius_mm / zr))
@@ -487,10 +490,10 @@ def _candidates(rig, left, right, max_epipolar_px, radius_mm, max_size_ratio):
     ii, jj = np.nonzero(D <= max_epipolar_px)
     if ii.size == 0:
         return D, []
-    X = _triangulate_np(
+    X = triangulate_np(
         rig, np.stack([left[i].centroid for i in ii]), np.stack([right[j].centroid for j in jj])
     )
-    zl, zr = _depths(rig, X)
+    zl, zr = depths(rig, X)
     out = []
     for k, (i, j) in enumerate(zip(ii, jj, strict=True)):
         if not (zl[k] > 0 and zr[k] > 0):
@@ -563,9 +566,9 @@ def _pairing(rig: StereoRig, bl: Blob, br: Blob, pairing_tol_px: float):
     Dm = epipolar_distance(rig, bl.ends, br.ends)  # (2, 2)
     err = np.array([Dm[0, 0] + Dm[1, 1], Dm[0, 1] + Dm[1, 0]])
     right_ends = [br.ends, br.ends[::-1]]
-    X = [_triangulate_np(rig, bl.ends, re) for re in right_ends]
-    Z = [np.stack(_depths(rig, x)) for x in X]  # each pairing's (camera, end) depths
-    zc = np.concatenate(_depths(rig, _triangulate_np(rig, bl.centroid, br.centroid)))
+    X = [triangulate_np(rig, bl.ends, re) for re in right_ends]
+    Z = [np.stack(depths(rig, x)) for x in X]  # each pairing's (camera, end) depths
+    zc = np.concatenate(depths(rig, triangulate_np(rig, bl.centroid, br.centroid)))
     if not np.all(zc > 0):
         raise DetectionError("the blob centres triangulate behind a camera")
     ratio = [z / zc[:, None] for z in Z]
@@ -718,7 +721,7 @@ def find_targets(
     skipped: list[Skipped] = []
 
     def make(i: int, j: int, d: float, ambiguous: bool, hint: int | None) -> Target:
-        X = _triangulate_np(rig, bl[i].centroid[None], br[j].centroid[None])[0]
+        X = triangulate_np(rig, bl[i].centroid[None], br[j].centroid[None])[0]
         return Target(
             id=len(targets),
             left=bl[i],
@@ -786,8 +789,8 @@ def find_targets(
             skipped.append(Skipped(reason, hint=k))
             continue
         d = float(epipolar_distance(rig, bl[i].centroid[None], br[j].centroid[None])[0, 0])
-        X = _triangulate_np(rig, bl[i].centroid[None], br[j].centroid[None])[0]
-        zl, zr = _depths(rig, X)
+        X = triangulate_np(rig, bl[i].centroid[None], br[j].centroid[None])[0]
+        zl, zr = depths(rig, X)
         if not d <= max_epipolar_px:
             reason = (
                 f"hint {k}: the dots near the hint are {d:.1f} px from each other's epipolar "

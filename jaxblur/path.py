@@ -14,7 +14,7 @@ exact covariance propagation from the parameters to the moments; "arc" is not.
   (any order of the moments blurs alike): the fit adds a smoothness prior on second
   differences (`smoothness_mm`, see `fit.FitConfig`).
 - "arc": an elliptic arc plus a linear drift, D(τ) = c + v·x + a·f1(s, x) + b·f2(s, x),
-  x = 2t − 1, with f1, f2 the cosine and sine of the swept angle s·x/2 (`_arc_shapes`):
+  x = 2t − 1, with f1, f2 the cosine and sine of the swept angle s·x/2 (`arc_shapes`):
   13 parameters for any single-frequency motion — a rotation about a fixed axis seen at
   any angle, a helix (the canonical scenario's paths, exactly), a vibration with drift.
   A polynomial needs degree 5–6 to follow a 270° arc to 0.005 mm (21 parameters at
@@ -73,7 +73,7 @@ ARC_ROWS = 5  # the arc's coefficient rows: c, v, a, b, (s, 0, 0)
 _ARC_SPANS = np.linspace(0.05, 2.0 * np.pi, 126)  # the starting grid of `fit_coefficients`
 
 
-def _arc_shapes(x: Float[Array, "N"], s, at: Float[Array, "M"] | None = None):
+def arc_shapes(x: Float[Array, "N"], s, at: Float[Array, "M"] | None = None):
     """The arc's shape functions (f1, f2) for a span s (rad), evaluated at times `at`
     (default: the moments x = 2t − 1 themselves).
 
@@ -134,7 +134,7 @@ class PathModel(eqx.Module):
         if self.kind == "arc":
             # The shapes are normalised over the moments (basis_D), evaluated at BD's times.
             xs = BD[:, 1]
-            f1, f2 = _arc_shapes(self.basis_D[:, 1], cD[4, 0], xs)
+            f1, f2 = arc_shapes(self.basis_D[:, 1], cD[4, 0], xs)
             D = BD[:, :1] * cD[0] + xs[:, None] * cD[1] + f1[:, None] * cD[2] + f2[:, None] * cD[3]
         else:
             D = BD @ cD
@@ -179,7 +179,7 @@ def _fit_arc(basis_D: Float[Array, "N K"], D: Float[Array, "N 3"]) -> Float[Arra
     one, x = basis_D[:, 0], basis_D[:, 1]
 
     def for_span(s):
-        f1, f2 = _arc_shapes(x, s)
+        f1, f2 = arc_shapes(x, s)
         A = jnp.stack([one, x, f1, f2], axis=-1)
         coef = jnp.linalg.lstsq(A, D)[0]
         return coef, jnp.sum((A @ coef - D) ** 2)

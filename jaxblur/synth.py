@@ -47,6 +47,7 @@ __all__ = [
     "random_path",
     "random_paths",
     "path_bbox",
+    "crop_box",
     "image_extent",
     "mid_exposure_px",
     "render_path_crop",
@@ -68,7 +69,8 @@ RADIUS_MM = 5.0
 # the number of targets) must not change the others (the rig, the noise).
 _RIG_STREAM, _SCENE_STREAM, _NOISE_STREAM = 1, 2, 3
 
-_CAPTURE_FILES = ("calibration.yaml", "left.png", "right.png", "capture.json", "truth.json")
+# What `synthesize` writes into a capture folder.
+CAPTURE_FILES = ("calibration.yaml", "left.png", "right.png", "capture.json", "truth.json")
 
 
 # ------------------------------------------------------------------------------------ rig
@@ -538,7 +540,7 @@ def render_path_crop(
     )
 
 
-def _crop_box(bbox, size, shape=None, margin: int = 4, multiple: int = 16):
+def crop_box(bbox, size, shape=None, margin: int = 4, multiple: int = 16):
     """Integer crop (u0, v0, w, h) around a bbox: a margin, sizes rounded up to `multiple`
     (few distinct shapes, so few compilations), kept inside the image."""
     u0 = math.floor(bbox[0]) - margin
@@ -605,7 +607,7 @@ def render_clean(
     paths = [_as_path(p) for p in paths]
     images = []
     for cam in rig.cameras:
-        boxes = [_crop_box(path_bbox(cam, p, radius_mm), size) for p in paths]
+        boxes = [crop_box(path_bbox(cam, p, radius_mm), size) for p in paths]
         images.append((cam, boxes))
     # One crop shape for all dots and both cameras: one compilation per capture.
     shape = (
@@ -616,7 +618,7 @@ def render_clean(
     for cam, _ in images:
         img = np.zeros((size[1], size[0]), dtype=np.float64)
         for p in paths:
-            u0, v0, w, h = _crop_box(path_bbox(cam, p, radius_mm), size, shape)
+            u0, v0, w, h = crop_box(path_bbox(cam, p, radius_mm), size, shape)
             cov = render_path_crop(
                 cam,
                 p,
@@ -716,7 +718,7 @@ def _check_destination(out: Path) -> None:
         return
     if not out.is_dir():
         raise ValueError(f"{out}: exists and is not a folder")
-    extra = sorted(p.name for p in out.iterdir() if p.name not in _CAPTURE_FILES)
+    extra = sorted(p.name for p in out.iterdir() if p.name not in CAPTURE_FILES)
     if extra:
         raise ValueError(
             f"{out}: exists and holds files a synthetic capture does not write "
@@ -736,7 +738,7 @@ def _place(tmp: Path, out: Path) -> None:
         return
     _check_destination(out)  # again: it may have changed while we rendered
     (out / "truth.json").unlink(missing_ok=True)
-    for name in _CAPTURE_FILES:
+    for name in CAPTURE_FILES:
         os.replace(tmp / name, out / name)
     tmp.rmdir()
 
@@ -917,7 +919,7 @@ def _run(args: argparse.Namespace) -> int:
         psf_sigma_px=args.psf,
     )
     blurs = ", ".join(f"{t['blur_px']:.1f}" for t in truth["targets"])
-    print(f"wrote {args.out}/ ({', '.join(_CAPTURE_FILES)})")
+    print(f"wrote {args.out}/ ({', '.join(CAPTURE_FILES)})")
     print(
         f"{len(truth['targets'])} {truth['polarity']} dot(s), blur {blurs} px, "
         f"{truth['moments']} moments, {truth['bits']}-bit, noise σ {truth['noise_sigma']:g} "

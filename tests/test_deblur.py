@@ -89,7 +89,7 @@ def test_sirt_deblur_vmapped_over_factors(scene):
 def _assert_same_solutions(a, b, rtol=1e-12):
     """Two batched RelaxSolutions (leading factor axis) agree to round-off."""
     np.testing.assert_allclose(a.value, b.value, rtol=rtol, atol=1e-13)
-    np.testing.assert_array_equal(np.asarray(a.result._value), np.asarray(b.result._value))
+    np.testing.assert_array_equal(np.asarray(a.result == b.result), True)
     assert set(a.stats) == set(b.stats)
     for key in a.stats:
         np.testing.assert_allclose(a.stats[key], b.stats[key], rtol=rtol, atol=1e-13, err_msg=key)

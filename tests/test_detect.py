@@ -418,16 +418,16 @@ def test_a_curved_streak_whose_ends_do_not_triangulate_starts_at_the_centres_dep
     the whole capture failed). From it `jaxblur fit` fits the dot to 0.020 mm (bound
     0.026)."""
     from jaxblur import synth
-    from jaxblur.detect import PAIRING_DEPTH_FACTOR, _depths, _triangulate_np
+    from jaxblur.detect import PAIRING_DEPTH_FACTOR, depths, triangulate_np
     from jaxblur.io import load_capture
 
     synth.synthesize(tmp_path / "cap", seed=10, blur_px=30.0, n_targets=1)
     cap = load_capture(tmp_path / "cap")
     (tg,) = find_targets(cap.rig, cap.left, cap.right, cap.radius_mm, cap.polarity).targets
-    centre = _triangulate_np(cap.rig, tg.left.centroid, tg.right.centroid)
-    z = float(_depths(cap.rig, centre)[0][0])
+    centre = triangulate_np(cap.rig, tg.left.centroid, tg.right.centroid)
+    z = float(depths(cap.rig, centre)[0][0])
     for right_ends in (tg.right.ends, tg.right.ends[::-1]):  # the fallback is what is tested
-        ends_z = _depths(cap.rig, _triangulate_np(cap.rig, tg.left.ends, right_ends))[0]
+        ends_z = depths(cap.rig, triangulate_np(cap.rig, tg.left.ends, right_ends))[0]
         assert not np.all((ends_z > z / PAIRING_DEPTH_FACTOR) & (ends_z < z * PAIRING_DEPTH_FACTOR))
     r, D = initial_path(cap.rig, tg.left, tg.right, 16, cap.radius_mm)
     np.testing.assert_allclose(np.asarray(cap.rig.left.depth(D)), z, rtol=1e-9)

@@ -8,7 +8,7 @@ import pytest
 from numpy.polynomial import legendre
 
 from jaxblur import render, synth
-from jaxblur.path import _arc_shapes, make_path_model
+from jaxblur.path import arc_shapes, make_path_model
 
 N, S = 16, 4
 
@@ -76,8 +76,8 @@ def test_arc_shapes_near_zero_span():
     """Finite and continuous through s = 0 (the floor), where they are the quadratic and
     the cubic less their constant and linear parts."""
     x = 2 * render.moment_times(N) - 1
-    f1, f2 = _arc_shapes(x, 0.0)
-    g1, g2 = _arc_shapes(x, 1e-3)
+    f1, f2 = arc_shapes(x, 0.0)
+    g1, g2 = arc_shapes(x, 1e-3)
     assert np.all(np.isfinite(f1)) and np.all(np.isfinite(f2))
     np.testing.assert_allclose(f1, g1, atol=1e-6)
     np.testing.assert_allclose(f2, g2, atol=1e-6)

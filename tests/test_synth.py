@@ -125,7 +125,7 @@ def test_path_dict_round_trip(rig):
 
 # ---------------------------------------------------------------------------------- renderer
 def _crop_of(rig, tr):
-    return synth._crop_box(synth.path_bbox(rig.left, tr.path), rig.image_size)
+    return synth.crop_box(synth.path_bbox(rig.left, tr.path), rig.image_size)
 
 
 def test_kernel_is_renders_hard_edge(rig):
@@ -155,7 +155,7 @@ def test_static_dot_area_matches_the_projected_ellipse(rig):
     r = np.array([0.35, -0.25, 0.1])
     D = np.array([0.0, 0.0, 1000.0])
     path = synth.HelicalPath.static(D, r)
-    u0, v0, w, h = synth._crop_box(synth.path_bbox(cam, path), rig.image_size)
+    u0, v0, w, h = synth.crop_box(synth.path_bbox(cam, path), rig.image_size)
     cov = np.asarray(synth.render_path_crop(cam, path, u0, v0, w, h))
     expected = _ellipse_area_px(cam, r, D, synth.RADIUS_MM)
     assert 400 < expected < 480  # ≈ π 12.5² · cos(tilt)
@@ -236,7 +236,7 @@ def test_add_noise_levels_and_dtypes():
 # ---------------------------------------------------------------------------------- folders
 def test_capture_folder_matches_the_contract(capture):
     folder, truth = capture
-    assert sorted(p.name for p in folder.iterdir()) == sorted(synth._CAPTURE_FILES)
+    assert sorted(p.name for p in folder.iterdir()) == sorted(synth.CAPTURE_FILES)
     assert not list(folder.parent.glob(".cap.tmp-*"))  # no temporary folder left behind
     cap = io.load_capture(folder)
     assert cap.image_size == (1920, 1080) and cap.bit_depth == 8
