@@ -15,7 +15,6 @@ from pathlib import Path
 
 PATH_MODELS = ("poly", "spline", "free", "arc")
 STARTS = ("views", "ends", "all")
-SYNTH_FILES = "calibration.yaml, left.png, right.png, capture.json, truth.json"
 
 
 def _positive_int(text: str) -> int:
@@ -261,7 +260,7 @@ def _run_demo(args) -> int:
 
 # ----------------------------------------------------------------------------- synth
 def _run_synth(args) -> int:
-    from .synth import synthesize
+    from .synth import CAPTURE_FILES, synthesize
 
     truth = synthesize(
         args.out,
@@ -276,7 +275,7 @@ def _run_synth(args) -> int:
         psf_sigma_px=args.psf,
     )
     blurs = ", ".join(f"{t['blur_px']:.1f}" for t in truth["targets"])
-    print(f"wrote {args.out}/ ({SYNTH_FILES})")
+    print(f"wrote {args.out}/ ({', '.join(CAPTURE_FILES)})")
     print(
         f"{len(truth['targets'])} {truth['polarity']} dot(s), blur {blurs} px, "
         f"{truth['moments']} moments, {truth['bits']}-bit, noise σ {truth['noise_sigma']:g} "
