@@ -118,7 +118,7 @@ class NumpyModel:
 
     @staticmethod
     def euler(r: np.ndarray) -> np.ndarray:
-        """(M, 3) → (M, 3, 3), R = Rz · Ry · Rx (DESIGN.md)."""
+        """(M, 3) → (M, 3, 3), R = Rz · Ry · Rx (docs/formats.md)."""
         cx, sx = np.cos(r[:, 0]), np.sin(r[:, 0])
         cy, sy = np.cos(r[:, 1]), np.sin(r[:, 1])
         cz, sz = np.cos(r[:, 2]), np.sin(r[:, 2])
@@ -294,7 +294,7 @@ def main(argv: list[str] | None = None) -> dict:
     runs = [_timed(pipeline_fit, j, 1) for j in range(k)]
     record("fit_capture, 1 worker", runs, None, lambda r: int(r.steps), lambda r: r.D)
 
-    # One start: fit.solve with the default config; and jaxopt through the same `solve`
+    # One start: search.solve with the default config; and jaxopt through the same `solve`
     # (same config, same staging, same uncertainty step).
     for name, cfg in (
         ("solve (default)", FitConfig()),

@@ -1,6 +1,6 @@
 """Speed and accuracy of the SMP renderer (paper eqs. 16–20) on the canonical stereo crops.
 
-Both cameras of the canonical rig (DESIGN.md: f ≈ 2500 px, k1 ≈ −0.12, k2 ≈ 0.05, right
+Both cameras of the canonical rig (docs/results.md: f ≈ 2500 px, k1 ≈ −0.12, k2 ≈ 0.05, right
 camera 300 mm to the right, verged 12°), one 64 × 64 crop each around a bright dot of
 radius 5 mm at ≈ 1000 mm moving on a helical arc with a drift in depth and a slow tilt
 (≈ 18 px of blur), 16 moments, 4 sub-samples per moment. Timed (jit-compiled, best of
@@ -42,7 +42,7 @@ BACKGROUND = 20.0
 
 
 def canonical_rig() -> StereoRig:
-    """The canonical rig of DESIGN.md, as cv2.stereoCalibrate would return it."""
+    """The canonical rig (docs/results.md), as cv2.stereoCalibrate would return it."""
     K1 = np.array([[2500.0, 0.0, 959.5], [0.0, 2498.0, 539.5], [0.0, 0.0, 1.0]])
     D1 = np.array([-0.12, 0.05, 1.0e-4, -1.0e-4, 0.0])
     K2 = np.array([[2510.0, 0.0, 964.0], [0.0, 2507.0, 536.0], [0.0, 0.0, 1.0]])

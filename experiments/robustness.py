@@ -1,7 +1,7 @@
 """The fit off the canonical scenario: capture conditions, optics and path families.
 
 The fits are meant for captures this project did not render, so this sweeps the capture
-conditions one at a time away from the canonical scenario (DESIGN.md: a bright 5 mm dot,
+conditions one at a time away from the canonical scenario (docs/results.md: a bright 5 mm dot,
 Gaussian σ = 2 on 8 bits, 16 moments) and checks that the default `jaxblur fit` still
 ends where the data allow: each dot's path error (`metrics.path_error` against
 truth.json) beside the error its Cramér–Rao bound predicts (`FitResult.crlb_mm`), and the

@@ -25,11 +25,9 @@ and, after :func:`stack_operators`, over crops.
 Many relaxation factors: pass them to :func:`sirt_deblur` as a 1-D ``omega``. The F iterates
 are then one (texels, F) array, factor axis last, and each stored entry of R is one gather of
 a contiguous row of F values (the F factors ride in SIMD lanes) instead of F scalar gathers,
-which is what ``jax.vmap`` over ``omega`` gives (it puts the batch axis first). Measured on
-2 CPU cores, 64×64 crop, 16 moments, 100 sweeps, 32 factors, float64: 1.4 s CPU with
-``jax.vmap``, 0.1 s factor-last (``experiments/relaxation_sweep.py``). The per-moment form of
-R (4 bilinear weights per moment, 64 gathers a pixel instead of the merged ≈ 29) measured
-1.7× slower in the same layout, and its ``jax.linear_transpose`` (a scatter-add) slower still.
+which is what ``jax.vmap`` over ``omega`` gives (it puts the batch axis first): ≈ 10× faster
+(``experiments/relaxation_sweep.py``, docs/results.md). R stores its per-moment bilinear
+weights merged per pixel (≈ 29 gathers a pixel instead of 64).
 """
 
 import dataclasses

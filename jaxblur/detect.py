@@ -547,7 +547,7 @@ def match_blobs(
 # the triangulated blob centres' depth (in both cameras): far more depth change than any
 # dot makes within one exposure. A curved streak (a helical arc of 270°, 30 px) has ends
 # ~8 px off each other's epipolar lines in either pairing, and its rays then cross behind a
-# camera or near infinity (Table 1's 30 px seed 10: depths −3.6e14 and −2.7e17 mm).
+# camera or near infinity (docs/design/search.md).
 PAIRING_DEPTH_FACTOR = 2.0
 
 

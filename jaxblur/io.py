@@ -1,6 +1,6 @@
 """Files at the edges: the capture folder (input contract), calibrations, results.
 
-The capture folder of DESIGN.md::
+The capture folder (docs/formats.md)::
 
     CAPTURE/
       calibration.yaml   OpenCV FileStorage YAML: K1, D1, K2, D2, R, T, image_size [w, h]
@@ -48,7 +48,7 @@ _CALIB_KEYS = ("K1", "D1", "K2", "D2", "R", "T", "image_size")
 
 
 class CaptureError(ValueError):
-    """A capture folder, calibration or result file that breaks the contract of DESIGN.md."""
+    """A capture folder, calibration or result file that breaks the contract of docs/formats.md."""
 
 
 # ---------------------------------------------------------------------------- calibration
@@ -196,7 +196,7 @@ def save_calibration(path: str | os.PathLike, rig: StereoRig) -> None:
         fs.write("D2", D2.reshape(1, 5))
         fs.write("R", R)
         fs.write("T", T.reshape(3, 1))
-        # A plain YAML sequence, as DESIGN.md writes it, not a 2×1 opencv-matrix.
+        # A plain YAML sequence, as docs/formats.md writes it, not a 2×1 opencv-matrix.
         fs.startWriteStruct("image_size", cv2.FileNode_SEQ | cv2.FileNode_FLOW)
         fs.write("", int(rig.image_size[0]))
         fs.write("", int(rig.image_size[1]))
@@ -304,7 +304,7 @@ def _parse_capture_json(path: Path, data: Any, image_size: tuple[int, int] | Non
 
 
 def load_capture(folder: str | os.PathLike) -> Capture:
-    """Read and validate a capture folder (DESIGN.md's input contract).
+    """Read and validate a capture folder (the input contract of docs/formats.md).
 
     Raises `CaptureError` naming the file (and key) for a missing or malformed file, a
     colour or non-8/16-bit image, left and right images that differ in size or depth, a
@@ -392,7 +392,7 @@ def _jsonable(x):
 
 
 def write_result(path: str | os.PathLike, result: dict) -> None:
-    """Write a result dict (DESIGN.md's output contract) as JSON, atomically.
+    """Write a result dict (the output contract of docs/formats.md) as JSON, atomically.
 
     NumPy and JAX arrays become lists; non-finite numbers become null.
     """

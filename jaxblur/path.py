@@ -18,10 +18,7 @@ exact covariance propagation from the parameters to the moments; "arc" is not.
   13 parameters for any single-frequency motion — a rotation about a fixed axis seen at
   any angle, a helix (the canonical scenario's paths, exactly), a vibration with drift.
   A polynomial needs degree 5–6 to follow a 270° arc to 0.005 mm (21 parameters at
-  degree 6), and each extra order costs precision: on the canonical captures the
-  Cramér–Rao bound of the arc's positions is 0.019 / 0.019 / 0.031 mm at 3 / 10 / 30 px
-  of blur against 0.026 / 0.022 / 0.036 mm for degree 4, which is itself biased by
-  0.003 / 0.009 / 0.026 mm on those arcs (scratch analysis of Table 1's captures).
+  degree 6), and each extra order costs precision (docs/design/search.md has the bounds).
 """
 
 from __future__ import annotations

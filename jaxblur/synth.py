@@ -1,4 +1,4 @@
-"""Synthetic captures with known truth: the canonical scenario of DESIGN.md.
+"""Synthetic captures with known truth: the canonical scenario (docs/results.md).
 
 A scene is a calibrated stereo rig and one or more dots, each moving along a helical arc
 (with a drift in depth and a slow tilt of its normal) during the exposure. The images are
@@ -56,7 +56,7 @@ __all__ = [
     "synthesize",
 ]
 
-# Canonical scenario (DESIGN.md).
+# The canonical scenario (docs/results.md).
 IMAGE_SIZE = (1920, 1080)  # (width, height)
 BASELINE_MM = 300.0
 VERGENCE_RAD = math.radians(12.0)
@@ -558,7 +558,7 @@ def crop_box(bbox, size, shape=None, margin: int = 4, multiple: int = 16):
 def _levels(bits: int, polarity: str, background: float, contrast: float):
     """(background, contrast, scale) in the file's gray levels.
 
-    Levels are given in 8-bit units, as DESIGN.md states them (background 20, dot 200);
+    Levels are given in 8-bit units, as the canonical scenario states them (background 20, dot 200);
     a 16-bit capture is the same scene on the finer scale (× 257 = 65535 / 255). "dark"
     swaps the two levels (background 200, dot 20).
     """
@@ -766,7 +766,7 @@ def synthesize(
     """Write a canonical synthetic capture folder with its truth; return the truth dict.
 
     The folder holds calibration.yaml, left.png, right.png and capture.json (the input
-    contract of DESIGN.md, written by `io.write_capture`), with per-target hints
+    contract of docs/formats.md, written by `io.write_capture`), with per-target hints
     {"left_px", "right_px"} (the dot centre's image at mid-exposure) only if `hints`, and
     truth.json::
 

@@ -1,4 +1,4 @@
-"""Shared test problems: the canonical rig of DESIGN.md and random cameras.
+"""Shared test problems: the canonical rig (docs/results.md) and random cameras.
 
 Import from any test module as ``from helpers import canonical_rig`` (pytest puts tests/ on
 sys.path). Everything is deterministic: the same call gives the same numbers.
@@ -37,7 +37,7 @@ def canonical_opencv() -> dict[str, np.ndarray | tuple[int, int]]:
 
 
 def canonical_rig() -> StereoRig:
-    """The canonical stereo rig of DESIGN.md as a `StereoRig` (world = left camera frame)."""
+    """The canonical stereo rig (docs/results.md) as a `StereoRig` (world = left camera frame)."""
     c = canonical_opencv()
     return StereoRig.from_opencv(
         c["K1"], c["D1"], c["K2"], c["D2"], c["R"], c["T"], c["image_size"]

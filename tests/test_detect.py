@@ -40,7 +40,7 @@ CAMS = {
 
 
 def _rig():
-    """The canonical scenario's rig (DESIGN.md), from tests/helpers.py."""
+    """The canonical scenario's rig (docs/results.md), from tests/helpers.py."""
     return canonical_rig()
 
 

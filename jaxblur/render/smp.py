@@ -21,10 +21,7 @@ Accuracy (tests/test_render.py, experiments/bench_render.py). Against a truth of
 edges, 8 × 8 supersampling and 32 sub-samples per moment, on the canonical 64 × 64 crops
 (f ≈ 2500 px, k1 ≈ −0.12, k2 ≈ 0.05, 5 mm dot at ≈ 1000 mm, background 20, contrast 180,
 16 moments), the defaults — edge="box", supersample=1, substeps=4 — stay within 0.5 % of
-the contrast for 3–30 px of blur: measured 0.74 / 0.24 / 0.18 gray levels (0.41 / 0.13 /
-0.10 %) at 3 / 18 / 30 px, most of it the truth's own 8 × 8 sampling error (against a
-16 × 16 truth: 0.28 / 0.09 / 0.17). Without the curvature correction the 3 px case is
-0.94 gray levels (0.52 %); with substeps=1 the 30 px streak ghosts (> 0.5 %). Known limit:
+the contrast for 3–30 px of blur (docs/design/rendering.md has the figures). Known limit:
 a dot seen within ~2° of edge-on is a sliver narrower than a pixel, whose two edges share
 pixels; the one-edge pixel model over-covers it (up to ~2× the light at 89°; 1 % at 85°).
 
