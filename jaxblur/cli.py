@@ -1,20 +1,31 @@
-"""The `jaxblur` command line: `jaxblur synth`, `jaxblur fit`, `jaxblur demo`.
+"""The `jaxblur` command line: `jaxblur synth`, `jaxblur fit`, `jaxblur export`, `jaxblur demo`.
 
 Every subcommand's arguments, the progress display and the demo's table live here; the
-work itself is the library's (`synth.synthesize`, `pipeline.fit_capture`, `io`). Errors
-in the input are reported as one line naming the culprit, not as a traceback. JAX and the
-fit are imported only when a subcommand needs them.
+work itself is the library's (`synth.synthesize`, `pipeline.fit_capture`, `io`, `result`).
+Errors in the input are reported as one line naming the culprit, not as a traceback;
+warnings and the "jaxblur" logger's notes as one line each.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import time
+import warnings
 from pathlib import Path
 
-PATH_MODELS = ("poly", "spline", "free", "arc")
-STARTS = ("views", "ends", "all")
+from .fit import PATH_MODELS
+from .search import STARTS
+
+# Exit status of every subcommand (argparse itself exits 2 on a usage error).
+EXIT_OK, EXIT_NOT_ALL_GOOD, EXIT_USAGE, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3, 4
+EXIT_CODES = (
+    "Exit status: 0 every dot fitted and converged; 1 results written, but some dot did not "
+    "converge; 2 usage error; 3 bad input (the file or key is named); 4 internal error (one "
+    "line; the traceback with --debug)."
+)
+logger = logging.getLogger("jaxblur")
 
 
 def _positive_int(text: str) -> int:
@@ -76,8 +87,7 @@ class Progress:
         if event.stage == "compiling":
             self._line(f"{self.label}: 0/{event.total}, compiling the fit ... {el:6.1f}s", False)
         elif event.stage == "refit":
-            self.close()
-            self._line(event.note, True)
+            self.close()  # the note itself goes through the "jaxblur" logger
         else:
             f = event.fitted
             r = f.result
@@ -125,7 +135,7 @@ def _add_fit_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--starts",
         default="views",
-        choices=STARTS,
+        choices=list(STARTS),
         help="starts per dot: views (default: each view's path, the stereo starts only where "
         "both fit badly), all (the four starts always), ends (the streak ends alone, fastest)",
     )
@@ -158,7 +168,10 @@ def _add_fit_options(p: argparse.ArgumentParser) -> None:
         default=None,
         help="threads for a dot's starts (default: the usable CPU cores, at most 4)",
     )
-    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument(
+        "-q", "--quiet", action="store_true", help="no progress display, warnings and errors only"
+    )
+    p.add_argument("-v", "--verbose", action="store_true", help="also debug messages")
 
 
 def _settings(args):
@@ -178,37 +191,90 @@ def _settings(args):
     )
 
 
-def _fit(capture, args):
+def _fit(capture, settings, args, out=None):
+    """`fit_capture` with the progress display; if it fails after some dots were fitted,
+    those are written to `out` (marked incomplete) before the error goes on."""
     from .pipeline import fit_capture
 
     progress = Progress("fitting dots", enabled=not args.quiet)
+    done = {}
+
+    def on_dot(event):
+        if event.fitted is not None:
+            done[event.fitted.id] = event.fitted
+        progress(event)
+
     try:
-        return fit_capture(capture, _settings(args), on_dot=progress)
+        return fit_capture(capture, settings, on_dot=on_dot)
+    except BaseException:
+        if out is not None and done:
+            from .io import write_result
+            from .result import result_dict
+
+            fitted = [done[k] for k in sorted(done)]
+            write_result(out, result_dict(capture, fitted, [], settings, complete=False))
+            logger.error("the fit failed: the %d dots fitted so far are in %s", len(done), out)
+        raise
     finally:
         progress.close()
 
 
 def _run_fit(args) -> int:
-    from .io import load_capture, write_result
-    from .result import result_dict
+    from .io import check_output_path, load_capture, write_csv, write_result
+    from .result import CSV_COLUMNS, csv_rows, result_dict
 
+    # Every output is checked before any fitting: a late failure must not lose the fit.
+    out = check_output_path(args.out or (args.capture / "result.json"), "--out")
+    csv_out = None if args.csv is None else check_output_path(args.csv, "--csv")
+    plot_out = None if args.plot is None else check_output_path(args.plot, "--plot")
     capture = load_capture(args.capture)
-    fitted, skipped = _fit(capture, args)
+    settings = _settings(args)
+    fitted, skipped = _fit(capture, settings, args, out)
     if not fitted:
         raise ValueError(f"{args.capture}: no dot could be fitted ({len(skipped)} skipped)")
-    out = args.out or (args.capture / "result.json")
-    write_result(out, result_dict(capture, fitted, skipped))
+    result = result_dict(capture, fitted, skipped, settings)
+    write_result(out, result)
     ok = sum(bool(f.result.converged) for f in fitted)
     print(f"wrote {out}: {len(fitted)} dots fitted ({ok} converged), {len(skipped)} skipped")
+    if csv_out is not None:
+        write_csv(csv_out, CSV_COLUMNS, csv_rows(result))
+        print(f"wrote {csv_out}")
     if fitted[0].gain is not None:
         how = "estimated from the residuals" if args.gain == "auto" else "given"
         print(f"pixels weighted by shot noise too: gain {fitted[0].gain:.4g} ({how})")
-    if args.plot is not None:
+    if plot_out is not None:
         from .plot import plot_fit
 
-        plot_fit(capture, fitted, args.plot)
-        print(f"wrote {args.plot}")
-    return 0 if ok == len(fitted) else 1
+        plot_fit(capture, fitted, plot_out)
+        print(f"wrote {plot_out}")
+    if ok < len(fitted):
+        bad = [f.id for f in fitted if not bool(f.result.converged)]
+        logger.warning("dots %s did not converge (converged=false in %s)", bad, out)
+        return EXIT_NOT_ALL_GOOD
+    return EXIT_OK
+
+
+# ----------------------------------------------------------------------------- export
+def _run_export(args) -> int:
+    import json
+
+    from .io import CaptureError, check_output_path, write_csv
+    from .result import CSV_COLUMNS, csv_rows
+
+    out = check_output_path(args.csv, "--csv")
+    try:
+        result = json.loads(Path(args.result).read_text())
+    except FileNotFoundError as e:
+        raise CaptureError(f"{args.result}: not found") from e
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CaptureError(f"{args.result}: not valid JSON ({e})") from e
+    try:
+        rows = csv_rows(result)
+    except (KeyError, TypeError, ValueError) as e:
+        raise CaptureError(f"{args.result}: not a jaxblur result.json ({e!r} missing)") from e
+    write_csv(out, CSV_COLUMNS, rows)
+    print(f"wrote {out}: {len(rows)} rows ({len(result['targets'])} dots)")
+    return EXIT_OK
 
 
 # ----------------------------------------------------------------------------- demo
@@ -234,8 +300,9 @@ def _run_demo(args) -> int:
             moments=args.moments or 16,
         )
         capture = load_capture(folder)
-        fitted, skipped = _fit(capture, args)
-        write_result(folder / "result.json", result_dict(capture, fitted, skipped))
+        settings = _settings(args)
+        fitted, skipped = _fit(capture, settings, args)
+        write_result(folder / "result.json", result_dict(capture, fitted, skipped, settings))
         true_paths = [np.array([m["D_mm"] for m in tt["moments"]]) for tt in truth["targets"]]
         head = ("dot", "initial mm", "fitted mm", "CRLB mm", "model", "steps", "conv", "s")
         widths = (3, 10, 10, 8, 6, 5, 5, 6)
@@ -317,14 +384,19 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=(
             "Compiled functions are kept in $JAXBLUR_CACHE_DIR (default "
             "~/.cache/jaxblur/xla; set it empty for no cache): a second run on crops of "
-            "the same size skips most of the compilation. Exit status: 0 when every dot "
-            "converged, 1 when some did not (results still written), 2 on bad input."
+            "the same size skips most of the compilation. " + EXIT_CODES
         ),
     )
+    from . import __version__
+
+    p.add_argument("--version", action="version", version=f"jaxblur {__version__}")
+    p.add_argument("--debug", action="store_true", help="show the traceback of an internal error")
     sub = p.add_subparsers(dest="command", required=True)
-    _add_synth_arguments(
-        sub.add_parser("synth", help="write a synthetic canonical capture folder with truth.json")
+    synth = sub.add_parser(
+        "synth", help="write a synthetic canonical capture folder with truth.json"
     )
+    _add_synth_arguments(synth)
+    synth.set_defaults(quiet=False, verbose=False)
     fit = sub.add_parser("fit", help="fit the paths of a capture folder")
     fit.add_argument(
         "capture", type=Path, help="capture folder (calibration.yaml, left/right.png, capture.json)"
@@ -335,8 +407,19 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument(
         "--plot", type=Path, default=None, help="write a PNG of observed/rendered/residual crops"
     )
+    fit.add_argument(
+        "--csv", type=Path, default=None, help="also write the paths as a CSV table (see export)"
+    )
     _add_fit_options(fit)
     fit.set_defaults(func=_run_fit)
+    export = sub.add_parser(
+        "export",
+        help="a result.json as a CSV table, one row per dot and moment",
+        epilog="Columns: " + ", ".join(_csv_columns()) + ".",
+    )
+    export.add_argument("result", type=Path, help="a result.json written by jaxblur fit")
+    export.add_argument("--csv", type=Path, required=True, help="the CSV file to write")
+    export.set_defaults(func=_run_export, quiet=False, verbose=False)
     demo = sub.add_parser("demo", help="synthesise the canonical capture and fit it")
     demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     demo.add_argument(
@@ -351,19 +434,56 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _csv_columns() -> tuple[str, ...]:
+    from .result import CSV_COLUMNS
+
+    return CSV_COLUMNS
+
+
+def _one_line(message, category, filename, lineno, line=None) -> str:
+    """A warning as a measurement tool prints it: one line, no source echo."""
+    return f"jaxblur: warning: {message}\n"
+
+
+def _logging(args) -> logging.Handler:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("jaxblur: %(message)s"))
+    level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
+    logger.addHandler(handler)
+    logger.setLevel(level)
+    return handler
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from ._config import enable_compile_cache
     from .io import CaptureError
 
-    # Each command is a new process that would compile its fit again: keep the compiled
-    # functions on disk (JAXBLUR_CACHE_DIR; empty for none).
-    enable_compile_cache()
+    handler = _logging(args)
+    formatwarning, warnings.formatwarning = warnings.formatwarning, _one_line
     try:
+        # Each command is a new process that would compile its fit again: keep the compiled
+        # functions on disk (JAXBLUR_CACHE_DIR; empty for none).
+        enable_compile_cache()
         return int(args.func(args) or 0)
     except (CaptureError, FileNotFoundError, ValueError) as e:
         print(f"jaxblur {args.command}: error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print(f"jaxblur {args.command}: interrupted", file=sys.stderr)
+        return EXIT_INTERNAL
+    except Exception as e:
+        if args.debug:
+            raise
+        print(
+            f"jaxblur {args.command}: internal error: {type(e).__name__}: {e} (--debug for "
+            "the traceback)",
+            file=sys.stderr,
+        )
+        return EXIT_INTERNAL
+    finally:
+        warnings.formatwarning = formatwarning
+        logger.removeHandler(handler)
 
 
 if __name__ == "__main__":

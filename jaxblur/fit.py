@@ -74,7 +74,23 @@ __all__ = [
     "stack_problems",
     "pad_batch",
     "shard",
+    # The parameter layout, for the search's stages.
+    "PIN",
+    "pack",
+    "unpack",
+    "layout_pins",
+    "psf_index",
+    "psf_pins",
+    "degree_pins",
+    "with_photometry_pins",
+    "psf_score",
+    "select",
+    "warm_start",
+    "without_offsets",
 ]
+
+
+PATH_MODELS = ("poly", "spline", "free", "arc")  # `FitConfig.path`, see `jaxblur.path`
 
 
 class FitConfig(eqx.Module):
@@ -146,7 +162,7 @@ class FitConfig(eqx.Module):
             raise ValueError(
                 f"`FitConfig(solver={self.solver!r})` must be 'optimistix' or 'jaxopt'"
             )
-        if self.path not in ("poly", "spline", "free", "arc"):
+        if self.path not in PATH_MODELS:
             raise ValueError(
                 f"`FitConfig(path={self.path!r})` must be 'poly', 'spline', 'free' or 'arc'"
             )
@@ -370,15 +386,19 @@ class Stopping(eqx.Module):
     `step_limit`: the stage's step cap, at most `FitConfig.max_steps` (a fit stopped by it
     is not converged)."""
 
-    stall_chi2: Float[Array, ""]
-    step_limit: Int[Array, ""]
+    # Always arrays of these dtypes: a Python number would be static, and a weakly typed
+    # leaf would key a second compilation.
+    stall_chi2: Float[Array, ""] = eqx.field(converter=lambda x: jnp.asarray(x, float))
+    step_limit: Int[Array, ""] = eqx.field(converter=lambda x: jnp.asarray(x, jnp.int32))
 
     @staticmethod
     def of(stall_chi2: float, step_limit: int | None = None) -> Stopping:
-        """Thresholds from Python numbers, always with the same dtypes (a weakly typed
-        leaf would key a second compilation)."""
+        """Thresholds from Python numbers; `step_limit` None: no cap below
+        `FitConfig.max_steps`."""
+        if step_limit is not None and not step_limit >= 1:
+            raise ValueError(f"`Stopping.of(step_limit={step_limit!r})` must be ≥ 1 (or None)")
         limit = NO_STEP_LIMIT if step_limit is None else min(int(step_limit), NO_STEP_LIMIT)
-        return Stopping(jnp.asarray(stall_chi2, float), jnp.asarray(limit, jnp.int32))
+        return Stopping(stall_chi2, limit)
 
 
 class _StallState(eqx.Module):

@@ -19,11 +19,14 @@ noise) that the camera never produced. A 3-channel file whose channels are all i
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import math
 import numbers
 import os
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -42,6 +45,8 @@ __all__ = [
     "load_capture",
     "write_capture",
     "write_result",
+    "write_csv",
+    "check_output_path",
 ]
 
 _CALIB_KEYS = ("K1", "D1", "K2", "D2", "R", "T", "image_size")
@@ -356,7 +361,11 @@ def _atomic_write_text(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w") as f:
+        # mkstemp makes the file private (0600): give it the mode of any new file instead.
+        umask = os.umask(0o022)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)
+        with os.fdopen(fd, "w", newline="") as f:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
@@ -439,3 +448,32 @@ def write_capture(
             raise CaptureError(f"{folder / (name + '.png')}: OpenCV could not write it")
     _atomic_write_text(folder / "capture.json", json.dumps(_jsonable(capture_json), indent=2))
     return folder
+
+
+def write_csv(path: str | os.PathLike, columns: Sequence[str], rows: list[dict]) -> None:
+    """Write rows (dicts keyed by `columns`) as a CSV file with a header, atomically; None
+    and non-finite numbers are written as empty fields."""
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(columns)
+    for row in rows:
+        writer.writerow(["" if (v := _jsonable(row.get(c))) is None else v for c in columns])
+    _atomic_write_text(Path(path), buf.getvalue())
+
+
+def check_output_path(path: str | os.PathLike, what: str) -> Path:
+    """`path` if a file can be written there (atomically, as `write_result` does): not a
+    folder, in a folder that exists or can be made and is writable; else `CaptureError`
+    naming it. For checking outputs before any long work."""
+    path = Path(path)
+    if path.is_dir():
+        raise CaptureError(f"{path}: {what} is a folder; give a file name")
+    parent = path.parent
+    existing = parent
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise CaptureError(f"{path}: {what}: {existing} is not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise CaptureError(f"{path}: {what}: cannot write in {existing}")
+    return path

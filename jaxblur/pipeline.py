@@ -60,9 +60,7 @@ class Settings:
 
     def __post_init__(self):
         g = self.gain
-        if isinstance(g, str) and g != "auto":
-            raise ValueError(f"`Settings(gain={g!r})` must be a number ≥ 0, 'auto' or None")
-        if g is not None and not isinstance(g, str) and not g >= 0.0:
+        if not (g is None or g == "auto" or (not isinstance(g, str) and g >= 0.0)):
             raise ValueError(f"`Settings(gain={g!r})` must be a number ≥ 0, 'auto' or None")
         if self.moments is not None and not (isinstance(self.moments, int) and self.moments >= 1):
             raise ValueError(f"`Settings(moments={self.moments!r})` must be a positive integer")
@@ -72,7 +70,8 @@ class Settings:
 class DotEvent:
     """What `fit_capture` reports to its `on_dot` callback: `stage` is "compiling" (the
     first dot of a pass, whose fit compiles), "fitted" (a dot done) or "refit" (a
-    capture-level refit begins, `note` says why); `done` of `total` dots in this pass."""
+    capture-level refit begins; `note` says why, as the "jaxblur" logger does); `done` of
+    `total` dots in this pass."""
 
     stage: str
     done: int
@@ -84,37 +83,28 @@ class DotEvent:
 def _fit_pass(
     prep: PreparedCapture, settings: Settings, on_dot: Callable[[DotEvent], None]
 ) -> list[FittedTarget]:
-    """Every dot of a prepared capture through the search, at its noise model."""
+    """Every dot of a prepared capture through the search, at its noise model: one dot
+    after another, or all of them as one batch (`Settings.batch`; each dot's `seconds`
+    then the batch's share)."""
     cfg, search = prep.config, settings.search
     gain = float(prep.gain) if prep.gain else None
     n = len(prep.problems)
-    if not n:
-        return []
     if settings.batch:
-        on_dot(DotEvent("compiling", 0, n))
-        t0 = time.perf_counter()
-        res = fit_dots(prep, range(n), as_batch(cfg, search), search)
-        jax.block_until_ready(res)
-        dt = (time.perf_counter() - t0) / n
-        fitted = [
-            FittedTarget(k, prep.targets[k], prep.boxes[k], r, dt, model_name(cfg, r), gain)
-            for k, r in enumerate(res)
-        ]
-        for k, f in enumerate(fitted):
-            on_dot(DotEvent("fitted", k + 1, n, f))
-        return fitted
-    run = one_by_one(cfg, search)
-    fitted = []
-    for k in range(n):
-        if k == 0:
+        groups, run = [list(range(n))], as_batch(cfg, search)
+    else:
+        groups, run = [[k] for k in range(n)], one_by_one(cfg, search)
+    fitted: list[FittedTarget] = []
+    for ks in groups:
+        if not fitted:
             on_dot(DotEvent("compiling", 0, n))
         t0 = time.perf_counter()
-        (res,) = fit_dots(prep, [k], run, search)
+        res = fit_dots(prep, ks, run, search)
         jax.block_until_ready(res)
-        dt = time.perf_counter() - t0
-        f = FittedTarget(k, prep.targets[k], prep.boxes[k], res, dt, model_name(cfg, res), gain)
-        fitted.append(f)
-        on_dot(DotEvent("fitted", k + 1, n, f))
+        dt = (time.perf_counter() - t0) / len(ks)
+        for k, r in zip(ks, res, strict=True):
+            f = FittedTarget(k, prep.targets[k], prep.boxes[k], r, dt, model_name(cfg, r), gain)
+            fitted.append(f)
+            on_dot(DotEvent("fitted", len(fitted), n, f))
     return fitted
 
 

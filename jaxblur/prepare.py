@@ -394,15 +394,19 @@ def prepare_capture(
         {"reason": s.reason, "hint": None if s.hint is None else np.asarray(s.hint).tolist()}
         for s in search.skipped
     ]
-    usable, inits = [], []
+    inside = []
     for tg in search.targets:
-        where = np.round(tg.left.centroid, 1).tolist()
         if "touches_border" in tg.flags:
+            where = np.round(tg.left.centroid, 1).tolist()
             warnings.warn(f"target at left {where} touches the image border: skipped", stacklevel=2)
             skipped.append(
                 {"reason": "touches_border", "left_px": np.asarray(tg.left.centroid).tolist()}
             )
-            continue
+        else:
+            inside.append(tg)
+    usable, inits = [], []
+    for tg in inside:
+        where = np.round(tg.left.centroid, 1).tolist()
         try:
             inits.append(initial_path(capture.rig, tg.left, tg.right, n))
         except DetectionError as err:

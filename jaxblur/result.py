@@ -1,12 +1,17 @@
 """The output contract: one fitted dot (`FittedTarget`) and the result.json of a capture.
 
-docs/formats.md describes every field of result.json; `result_dict` writes them.
+docs/formats.md describes every field of result.json; `result_dict` writes them, and
+`csv_rows` turns a result into the tidy table of `jaxblur export` (one row a dot and moment).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 from dataclasses import dataclass
+from typing import Any
 
+import jax
 import numpy as np
 
 from . import __version__
@@ -16,7 +21,47 @@ from .io import Capture
 from .prepare import Box
 from .render import moment_times
 
-__all__ = ["FittedTarget", "model_name", "result_dict"]
+__all__ = [
+    "SCHEMA_VERSION",
+    "CONVENTIONS",
+    "CSV_COLUMNS",
+    "FittedTarget",
+    "model_name",
+    "target_dict",
+    "result_dict",
+    "settings_dict",
+    "rig_hash",
+    "csv_rows",
+]
+
+SCHEMA_VERSION = "1.0"
+# What the numbers of result.json mean (docs/formats.md, "Conventions").
+CONVENTIONS = {
+    "units": {"length": "mm", "angle": "rad", "image": "px", "time": "fraction of the exposure"},
+    "world_frame": "the left camera's frame, OpenCV axes (x right, y down, z forward)",
+    "stereo": "X_right = R · X_left + T (cv2.stereoCalibrate)",
+    "pixels": "(u, v) = (column, row), integer coordinates at pixel centres",
+    "pose": "X_world = R(r) · X_target + D, the dot in its plane Z = 0, normal +Z",
+    "rotation": "R(r) = Rz(rz) · Ry(ry) · Rx(rx), r = (rx, ry, rz)",
+    "moments": "t_i = (i − ½)/N, i = 1..N",
+    "direction": "a single blurred pair does not show which way the dot moved: the "
+    "moments may be reversed against the truth",
+}
+CSV_COLUMNS = (
+    "id",
+    "moment",
+    "t",
+    "x_mm",
+    "y_mm",
+    "z_mm",
+    "sd_x_mm",
+    "sd_y_mm",
+    "sd_z_mm",
+    "rx_rad",
+    "ry_rad",
+    "rz_rad",
+    "converged",
+)
 
 
 @dataclass
@@ -43,7 +88,7 @@ def model_name(config: FitConfig, result: FitResult) -> str:
     return f"poly{int(result.degree)}" if config.path == "poly" else config.path
 
 
-def _moments(t, r, D, D_sd=None) -> list[dict]:
+def _moments(t, r, D, D_sd=None, D_cov=None) -> list[dict]:
     out = []
     for i in range(len(t)):
         m = {
@@ -53,6 +98,8 @@ def _moments(t, r, D, D_sd=None) -> list[dict]:
         }
         if D_sd is not None:
             m["D_sd_mm"] = np.asarray(D_sd[i]).tolist()
+        if D_cov is not None:
+            m["D_cov_mm2"] = np.asarray(D_cov[i]).tolist()
         out.append(m)
     return out
 
@@ -77,17 +124,72 @@ def target_dict(f: FittedTarget) -> dict:
         "seconds": float(f.seconds),
         "flags": list(f.target.flags),
         "crops_px": [list(map(int, b)) for b in f.boxes],
-        "moments": _moments(t, res.r, res.D, res.D_sd),
+        "moments": _moments(t, res.r, res.D, res.D_sd, res.D_cov),
         "initial_moments": _moments(t, res.r0, res.D0),
     }
 
 
-def result_dict(capture: Capture, fitted: list[FittedTarget], skipped: list[dict]) -> dict:
-    """The result.json of a capture (docs/formats.md)."""
+def _plain(x: Any) -> Any:
+    """A settings value as JSON: dataclasses and equinox modules by their fields, other
+    objects (a lineax solver) by their repr."""
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return {f.name: _plain(getattr(x, f.name)) for f in dataclasses.fields(x)}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if x is None or isinstance(x, (bool, int, float, str)):
+        return x
+    return repr(x)
+
+
+def settings_dict(settings: Any) -> dict:
+    """The settings a result was fitted with (`pipeline.Settings`), as plain JSON."""
+    return _plain(settings)
+
+
+def rig_hash(rig: Any) -> str:
+    """sha256 of a calibration's numbers (every array of the `StereoRig`, float64)."""
+    h = hashlib.sha256()
+    for leaf in jax.tree.leaves(rig):
+        h.update(np.ascontiguousarray(np.asarray(leaf, dtype=np.float64)).tobytes())
+    return h.hexdigest()
+
+
+def result_dict(
+    capture: Capture,
+    fitted: list[FittedTarget],
+    skipped: list[dict],
+    settings: Any = None,
+    *,
+    complete: bool = True,
+) -> dict:
+    """The result.json of a capture (docs/formats.md): the fitted dots, the skipped ones,
+    and what is needed to read them (schema version, conventions, the `settings` used, the
+    calibration's hash). `complete` False marks a result written before every dot was
+    fitted (a run that failed late)."""
     return {
+        "schema_version": SCHEMA_VERSION,
         "jaxblur_version": __version__,
         "capture": str(capture.folder),
+        "calibration_sha256": rig_hash(capture.rig),
+        "complete": bool(complete),
+        "conventions": CONVENTIONS,
+        "settings": None if settings is None else settings_dict(settings),
         "moments": int(fitted[0].result.D.shape[0]) if fitted else int(capture.moments),
         "targets": [target_dict(f) for f in fitted],
         "skipped": skipped,
     }
+
+
+def csv_rows(result: dict) -> list[dict]:
+    """The tidy table of a result.json (`CSV_COLUMNS`): one row a dot and moment."""
+    rows = []
+    for tg in result["targets"]:
+        for k, m in enumerate(tg["moments"]):
+            sd = m.get("D_sd_mm") or [None] * 3
+            row = {"id": tg["id"], "moment": k + 1, "t": m["t"]}
+            row.update(zip(("x_mm", "y_mm", "z_mm"), m["D_mm"], strict=True))
+            row.update(zip(("sd_x_mm", "sd_y_mm", "sd_z_mm"), sd, strict=True))
+            row.update(zip(("rx_rad", "ry_rad", "rz_rad"), m["r_rad"], strict=True))
+            row["converged"] = tg["converged"]
+            rows.append(row)
+    return rows

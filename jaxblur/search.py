@@ -128,8 +128,8 @@ class SearchSettings:
 
 @dataclass(frozen=True)
 class Plan:
-    """What one call of the staged fit (`solve`, `fit_batch`) does; every field changes
-    data, not what is compiled.
+    """What one call of the staged fit (`solve`, `fit_batch`) does; no field but `arc`
+    (the arc is its own path model) changes what is compiled.
 
     degrees: the candidate degrees (None: `FitConfig.degrees`). arc: fit the arc after
     them (None: `FitConfig.arc`). uncertainty: the kept fit's bound and PSF stage (False:
@@ -144,6 +144,12 @@ class Plan:
     uncertainty: bool = True
     max_steps: int | None = None
     stall_chi2: float | None = None
+
+    def __post_init__(self):
+        if self.max_steps is not None and not self.max_steps >= 1:
+            raise ValueError(f"`Plan(max_steps={self.max_steps!r})` must be ≥ 1 (or None)")
+        if self.stall_chi2 is not None and not self.stall_chi2 >= 0.0:
+            raise ValueError(f"`Plan(stall_chi2={self.stall_chi2!r})` must be ≥ 0 (or None)")
 
 
 # `run(problems, plan, best)`: the fits of a list of problems under one plan, each
@@ -225,7 +231,9 @@ def _staged(
     # `psf` is read here only, not by the compiled fit: one compilation serves every mode.
     psf = plan.uncertainty and config.psf != "none"
     keep_psf = config.psf == "fit"
-    config = dataclasses.replace(config, psf="auto")
+    # Neither is read by the compiled stage (the stall is `stop`'s data): one compilation
+    # serves every PSF mode and stall threshold.
+    config = dataclasses.replace(config, psf="auto", stall_chi2=FitConfig.stall_chi2)
     finish = functools.partial(_finish, stage, bounds, stop, config=config, search=search)
     if config.path != "poly" or config.degree != "auto":
         res = stage(problem, config, stop)
@@ -518,10 +526,10 @@ def fit_dots(
     ks = list(ks)
     cfg = prep.config
     degree_race = cfg.path == "poly" and cfg.degree == "auto"
-    lowest = min(cfg.degrees)
     # The race's fits are final only when there is no degree race; otherwise they only
     # compare starts, and stop at `race_steps` (the winner goes on).
     if degree_race:
+        lowest = min(cfg.degrees)
         plan = Plan(degrees=(lowest,), arc=False, uncertainty=False, max_steps=search.race_steps)
     else:
         plan = Plan(arc=False)

@@ -12,6 +12,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 
 import cv2
 import numpy as np
@@ -32,15 +33,73 @@ def folder(tmp_path_factory):
 
 
 def test_synth_then_fit_writes_the_result(folder, tmp_path, capsys):
+    """`jaxblur fit --csv`: result.json, self-describing (schema, conventions, settings,
+    the calibration's hash, each moment's 3×3 covariance), and the same paths as a CSV
+    table that `jaxblur export` writes again from the JSON; both with a file's usual mode."""
     capsys.readouterr()
     out = tmp_path / "res" / "result.json"
-    assert cli.main(["fit", str(folder), "--out", str(out), "--quiet"]) == 0
+    table = tmp_path / "res" / "paths.csv"
+    argv = ["fit", str(folder), "--out", str(out), "--csv", str(table), "--quiet"]
+    assert cli.main(argv) == 0
     printed = capsys.readouterr()
-    assert printed.out.strip() == f"wrote {out}: 2 dots fitted (2 converged), 0 skipped"
+    assert printed.out.strip().splitlines() == [
+        f"wrote {out}: 2 dots fitted (2 converged), 0 skipped",
+        f"wrote {table}",
+    ]
     res = json.loads(out.read_text())
     assert res["moments"] == 8 and len(res["targets"]) == 2
     assert all(t["converged"] for t in res["targets"])
-    assert [p.name for p in out.parent.iterdir()] == ["result.json"]
+    assert res["schema_version"] and res["complete"] is True
+    assert res["conventions"]["rotation"].startswith("R(r) = Rz(rz) · Ry(ry) · Rx(rx)")
+    assert res["settings"]["search"]["starts"] == "views"
+    assert res["settings"]["fit"]["max_steps"] == 100 and res["settings"]["gain"] == "auto"
+    assert len(res["calibration_sha256"]) == 64
+    for m in res["targets"][0]["moments"]:
+        cov = np.array(m["D_cov_mm2"])
+        np.testing.assert_allclose(np.sqrt(np.diag(cov)), m["D_sd_mm"], rtol=1e-9)
+    assert sorted(p.name for p in out.parent.iterdir()) == ["paths.csv", "result.json"]
+    for p in (out, table):
+        assert p.stat().st_mode & 0o777 == 0o666 & ~_umask(), oct(p.stat().st_mode)
+    rows = table.read_text().splitlines()
+    assert rows[0].split(",") == list(cli._csv_columns())
+    assert len(rows) == 1 + 2 * 8
+    again = tmp_path / "again.csv"
+    assert cli.main(["export", str(out), "--csv", str(again)]) == 0
+    assert again.read_text() == table.read_text()
+    first = dict(zip(rows[0].split(","), rows[1].split(","), strict=True))
+    D = res["targets"][0]["moments"][0]["D_mm"]
+    assert [float(first[k]) for k in ("x_mm", "y_mm", "z_mm")] == D
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def test_outputs_are_checked_before_fitting(folder, tmp_path, capsys):
+    """An --out that names a folder is refused at once, naming it, before any fitting
+    (exit 3); so is an export of a file that is not a result."""
+    capsys.readouterr()
+    t0 = time.perf_counter()
+    assert cli.main(["fit", str(folder), "--out", str(tmp_path), "--quiet"]) == 3
+    assert time.perf_counter() - t0 < 5.0
+    err = capsys.readouterr().err.strip()
+    assert err == f"jaxblur fit: error: {tmp_path}: --out is a folder; give a file name"
+    bad = tmp_path / "x.json"
+    bad.write_text("{}")
+    assert cli.main(["export", str(bad), "--csv", str(tmp_path / "x.csv")]) == 3
+    assert "not a jaxblur result.json" in capsys.readouterr().err
+
+
+def test_version_and_usage(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--version"])
+    assert e.value.code == 0 and capsys.readouterr().out.startswith("jaxblur 0.")
+    with pytest.raises(SystemExit) as e:
+        cli.main(["fit", "x", "--moments", "0"])
+    assert e.value.code == 2
+    assert "--moments: '0' is not a positive integer" in capsys.readouterr().err
 
 
 def test_fit_that_does_not_converge_is_not_passed_off(folder, tmp_path, capsys):
@@ -141,7 +200,7 @@ def test_bad_input_is_one_line_naming_it(folder, tmp_path, capsys, case):
     breaker, names = BAD_INPUTS[case]
     breaker(broken)
     capsys.readouterr()
-    assert cli.main(["fit", str(broken), "--quiet"]) == 2
+    assert cli.main(["fit", str(broken), "--quiet"]) == cli.EXIT_BAD_INPUT == 3
     err = capsys.readouterr().err
     lines = err.strip().splitlines()
     assert len(lines) == 1, err
