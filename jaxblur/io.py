@@ -3,7 +3,8 @@
 The capture folder (docs/formats.md)::
 
     CAPTURE/
-      calibration.yaml   OpenCV FileStorage YAML: K1, D1, K2, D2, R, T, image_size [w, h]
+      calibration.yaml   K1, D1, K2, D2, R, T[, image_size [w, h]] (OpenCV FileStorage
+                         YAML/XML/JSON or plain JSON; OpenCV's other names, M1, D1, M2, D2, ...)
       left.png, right.png   grayscale, 8- or 16-bit
       capture.json       {"target": {"kind": "dot", "radius_mm": 5.0, "polarity": "bright"},
                           "moments": 16, "targets": [{"left_px": [u, v], "right_px": [u, v]}]}
@@ -24,6 +25,7 @@ import math
 import numbers
 import os
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -45,59 +47,176 @@ __all__ = [
 ]
 
 _CALIB_KEYS = ("K1", "D1", "K2", "D2", "R", "T", "image_size")
+# The names OpenCV's samples (stereo_calib: M1 D1 M2 D2 in intrinsics.yml, R T in
+# extrinsics.yml) and users of cv2.stereoCalibrate write each key under.
+_ALIASES: dict[str, tuple[str, ...]] = {
+    "K1": ("K1", "M1", "cameraMatrix1", "cameraMatrixL"),
+    "D1": ("D1", "distCoeffs1", "distortionCoefficients1", "distCoeffsL"),
+    "K2": ("K2", "M2", "cameraMatrix2", "cameraMatrixR"),
+    "D2": ("D2", "distCoeffs2", "distortionCoefficients2", "distCoeffsR"),
+    "R": ("R",),
+    "T": ("T",),
+    "image_size": ("image_size", "imageSize"),
+}
+# Below this norm (mm) T is a stereo baseline in metres: a rig's ≥ 0.1 m is ≥ 100 in mm.
+_METRES_T_NORM = 5.0
 
 
 class CaptureError(ValueError):
     """A capture folder, calibration or result file that breaks the contract of docs/formats.md."""
 
 
+def _found(x: Any, limit: int = 80) -> str:
+    """A short repr of a value found where something else was expected."""
+    if isinstance(x, np.ndarray):
+        x = x.tolist()
+    s = repr(x)
+    return s if len(s) <= limit else s[: limit - 1] + "…"
+
+
 # ---------------------------------------------------------------------------- calibration
-def _read_filestorage(path: Path) -> dict[str, Any]:
+def _node_value(node) -> Any:
+    """A FileStorage node as plain values: an opencv-matrix as an array, sequences as lists."""
+    if node.isMap():
+        try:
+            m = node.mat()
+        except cv2.error:
+            m = None
+        if m is not None:
+            return np.asarray(m)
+        return {k: _node_value(node.getNode(k)) for k in node.keys()}
+    if node.isSeq():
+        return [_node_value(node.at(i)) for i in range(node.size())]
+    if node.isInt() or node.isReal():
+        return node.real()
+    if node.isString():
+        return node.string()
+    return None
+
+
+def _read_filestorage(path: Path) -> tuple[dict[str, Any] | None, str]:
+    """(the top-level keys of an OpenCV FileStorage file, ""), or (None, why OpenCV could not
+    read it)."""
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     except (cv2.error, SystemError) as e:
-        # OpenCV raises cv2.error chained into a SystemError on a YAML syntax error.
+        # OpenCV raises cv2.error chained into a SystemError on a syntax error.
         cause = e.__cause__ if e.__cause__ is not None else e
-        raise CaptureError(f"{path}: not a readable OpenCV FileStorage file ({cause})") from e
-    if not fs.isOpened():
-        raise CaptureError(f"{path}: OpenCV FileStorage could not open it")
-    out: dict[str, Any] = {}
+        return None, str(cause).strip()
     try:
-        for key in _CALIB_KEYS:
-            node = fs.getNode(key)
-            if node.empty():
-                continue
-            if node.isSeq():
-                out[key] = [node.at(i).real() for i in range(node.size())]
-            elif node.isMap():
-                out[key] = node.mat()
-            elif node.isReal() or node.isInt():
-                out[key] = node.real()
-            else:
-                raise CaptureError(f"{path}: key `{key}` is neither a matrix nor a list")
+        if not fs.isOpened():
+            return None, "OpenCV FileStorage could not open it"
+        root = fs.root()
+        if not root.isMap():
+            return None, "its top level is not a map of keys"
+        return {k: _node_value(fs.getNode(k)) for k in root.keys()}, ""
     finally:
         fs.release()
-    return out
 
 
-def _read_json_calibration(path: Path) -> dict[str, Any]:
+def _opencv_matrix_json(path: Path, key: str, v: Any) -> Any:
+    """An OpenCV-JSON matrix ({"type_id": "opencv-matrix", rows, cols, data}) as an array."""
+    if not (isinstance(v, dict) and v.get("type_id") == "opencv-matrix"):
+        return v
+    rows, cols, data = v.get("rows"), v.get("cols"), v.get("data")
     try:
-        data = json.loads(path.read_text())
+        return np.asarray(data, dtype=np.float64).reshape(int(rows), int(cols))
+    except (TypeError, ValueError) as e:
+        raise CaptureError(
+            f"{path}: key `{key}` is a malformed opencv-matrix (rows {rows!r}, cols {cols!r}, "
+            f"data {_found(data)})"
+        ) from e
+
+
+def _read_calibration_file(path: Path) -> dict[str, Any]:
+    """Every top-level key of one calibration file.
+
+    One rule for every format: OpenCV FileStorage first (YAML, XML, JSON, as cv2.FileStorage
+    writes them); a ``.json`` file that FileStorage cannot read is read as plain JSON.
+    """
+    if not path.is_file():
+        raise CaptureError(f"{path}: calibration file not found")
+    data, why = _read_filestorage(path)
+    if data:
+        return data
+    if path.suffix.lower() != ".json":
+        raise CaptureError(
+            f"{path}: not a readable OpenCV FileStorage file ({why or 'it holds no keys'})"
+        )
+    try:
+        plain = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CaptureError(f"{path}: not valid JSON ({e})") from e
-    if not isinstance(data, dict):
-        raise CaptureError(f"{path}: must hold a JSON object with keys {', '.join(_CALIB_KEYS)}")
-    return data
+    if not isinstance(plain, dict):
+        raise CaptureError(
+            f"{path}: must hold a JSON object with keys {', '.join(_CALIB_KEYS)}, "
+            f"got {type(plain).__name__}"
+        )
+    return {k: _opencv_matrix_json(path, k, v) for k, v in plain.items()}
 
 
-def _matrix(path: Path, data: dict, key: str, shapes: tuple[tuple[int, ...], ...]) -> np.ndarray:
-    """data[key] as a finite float64 array of one of `shapes` (flattened when 1-D is asked)."""
-    if key not in data or data[key] is None:
-        raise CaptureError(f"{path}: missing key `{key}`")
+def _same_value(a: Any, b: Any) -> bool:
     try:
-        a = np.asarray(data[key], dtype=np.float64)
+        fa = np.asarray(a, dtype=np.float64).ravel()
+        fb = np.asarray(b, dtype=np.float64).ravel()
+    except (TypeError, ValueError):
+        return _found(a, 10**6) == _found(b, 10**6)
+    return bool(np.array_equal(fa, fb, equal_nan=True))
+
+
+@dataclass(frozen=True)
+class _Entry:
+    """One calibration key as found: its value, the file and the name it was given there."""
+
+    value: Any
+    path: Path
+    name: str
+
+    @property
+    def where(self) -> str:
+        return f"{self.path}: key `{self.name}`"
+
+
+def _merged_calibration(paths: Sequence[Path]) -> dict[str, _Entry]:
+    """The calibration keys of one or more files read together, under their canonical names.
+
+    A key found twice (under two aliases in one file, or in two files) must have the same
+    value each time.
+    """
+    merged: dict[str, _Entry] = {}
+    for path in paths:
+        data = _read_calibration_file(path)
+        for key, names in _ALIASES.items():
+            for name in names:
+                if name not in data or data[name] is None:
+                    continue
+                new = _Entry(data[name], path, name)
+                old = merged.get(key)
+                if old is None:
+                    merged[key] = new
+                elif not _same_value(old.value, new.value):
+                    raise CaptureError(
+                        f"{old.where} and {new.where} disagree ({_found(old.value)} against "
+                        f"{_found(new.value)}): the key is given twice with different values"
+                    )
+    return merged
+
+
+def _missing(paths: Sequence[Path], key: str) -> CaptureError:
+    files = ", ".join(str(p) for p in paths)
+    names = _ALIASES[key]
+    also = f" (read under any of {', '.join(names)})" if len(names) > 1 else ""
+    return CaptureError(f"{files}: missing key `{key}`{also}")
+
+
+def _matrix(entry: _Entry, shapes: tuple[tuple[int, ...], ...]) -> np.ndarray:
+    """entry's value as a finite float64 array of one of `shapes` (flattened when 1-D is asked)."""
+    try:
+        a = np.asarray(entry.value, dtype=np.float64)
     except (TypeError, ValueError) as e:
-        raise CaptureError(f"{path}: key `{key}` is not a numeric matrix ({e})") from e
+        raise CaptureError(
+            f"{entry.where} is not a numeric matrix, got {_found(entry.value)}"
+        ) from e
     for shape in shapes:
         if len(shape) == 1 and a.size == shape[0] and (a.ndim == 1 or 1 in a.shape):
             a = a.reshape(shape)
@@ -106,68 +225,102 @@ def _matrix(path: Path, data: dict, key: str, shapes: tuple[tuple[int, ...], ...
             break
     else:
         want = " or ".join("×".join(map(str, s)) for s in shapes)
-        raise CaptureError(f"{path}: key `{key}` must be {want}, got shape {a.shape}")
+        raise CaptureError(f"{entry.where} must be {want}, got shape {a.shape}")
     if not np.all(np.isfinite(a)):
-        raise CaptureError(f"{path}: key `{key}` has a non-finite entry: {a.tolist()}")
+        raise CaptureError(f"{entry.where} has a non-finite entry: {a.tolist()}")
     return a
 
 
-def _check_K(path: Path, key: str, K: np.ndarray) -> None:
+def _check_K(entry: _Entry, K: np.ndarray) -> None:
     if not (K[0, 0] > 0 and K[1, 1] > 0):
-        raise CaptureError(
-            f"{path}: key `{key}` must have positive fx, fy, got {K[0, 0]}, {K[1, 1]}"
-        )
+        raise CaptureError(f"{entry.where} must have positive fx, fy, got {K[0, 0]}, {K[1, 1]}")
     if K[1, 0] != 0 or np.any(K[2] != (0.0, 0.0, 1.0)):
-        raise CaptureError(f"{path}: key `{key}` must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+        raise CaptureError(
+            f"{entry.where} must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}"
+        )
 
 
-def _dist(path: Path, data: dict, key: str) -> np.ndarray:
-    d = _matrix(path, data, key, ((4,), (5,), (8,), (12,), (14,)))
+def _dist(entry: _Entry) -> np.ndarray:
+    d = _matrix(entry, ((4,), (5,), (8,), (12,), (14,)))
     if d.size > 5 and np.any(d[5:] != 0):
         # The rational, thin-prism and tilt terms are not modelled: refuse rather than drop.
         raise CaptureError(
-            f"{path}: key `{key}` has {d.size} coefficients with non-zero terms beyond k3; "
-            "jaxblur models (k1, k2, p1, p2, k3) only"
+            f"{entry.where} has {d.size} coefficients with non-zero terms beyond k3 "
+            f"({d[5:].tolist()}); jaxblur models (k1, k2, p1, p2, k3) only"
         )
     return d[:5]
 
 
-def load_calibration(path: str | os.PathLike) -> StereoRig:
-    """The `StereoRig` of a stereo calibration file (OpenCV FileStorage YAML, or JSON).
+def _calibration_paths(path: str | os.PathLike | Sequence[str | os.PathLike]) -> tuple[Path, ...]:
+    if isinstance(path, (str, os.PathLike)):
+        return (Path(path),)
+    paths = tuple(Path(p) for p in path)
+    if not paths:
+        raise CaptureError("no calibration file given (an empty list)")
+    return paths
 
-    Keys K1, D1, K2, D2, R, T and image_size [w, h], as ``cv2.stereoCalibrate`` returns
-    them (X_right = R · X_left + T, T in mm); the world frame is the left camera's. R may be
-    a 3×3 matrix or a Rodrigues vector. A ``.json`` file holds the same keys as nested lists.
-    Raises `CaptureError` naming the file and key for a missing file or key, a matrix of the
-    wrong shape, a non-finite entry or an R that is not a rotation.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise CaptureError(f"{path}: calibration file not found")
-    data = (
-        _read_json_calibration(path) if path.suffix.lower() == ".json" else _read_filestorage(path)
-    )
-    K1 = _matrix(path, data, "K1", ((3, 3),))
-    K2 = _matrix(path, data, "K2", ((3, 3),))
-    _check_K(path, "K1", K1)
-    _check_K(path, "K2", K2)
-    D1 = _dist(path, data, "D1")
-    D2 = _dist(path, data, "D2")
-    R = _matrix(path, data, "R", ((3, 3), (3,)))
+
+def _read_calibration(
+    path: str | os.PathLike | Sequence[str | os.PathLike],
+) -> tuple[StereoRig, Path | None]:
+    """The rig of the calibration file(s), and the file its image_size came from (None: the
+    calibration gives none, and the rig has no image_size)."""
+    paths = _calibration_paths(path)
+    data = _merged_calibration(paths)
+
+    def entry(key: str) -> _Entry:
+        if key not in data:
+            raise _missing(paths, key)
+        return data[key]
+
+    K1 = _matrix(entry("K1"), ((3, 3),))
+    K2 = _matrix(entry("K2"), ((3, 3),))
+    _check_K(entry("K1"), K1)
+    _check_K(entry("K2"), K2)
+    D1 = _dist(entry("D1"))
+    D2 = _dist(entry("D2"))
+    R = _matrix(entry("R"), ((3, 3), (3,)))
     if R.shape == (3, 3):
         err = np.abs(R.T @ R - np.eye(3)).max()
         if err > 1e-6 or np.linalg.det(R) < 0:
             raise CaptureError(
-                f"{path}: key `R` is not a rotation matrix (|RᵀR − I| = {err:.2g}, "
+                f"{entry('R').where} is not a rotation matrix (|RᵀR − I| = {err:.2g}, "
                 f"det = {np.linalg.det(R):.6g})"
             )
-    T = _matrix(path, data, "T", ((3,),))
-    size = _matrix(path, data, "image_size", ((2,),))
-    if np.any(size <= 0) or np.any(size != np.round(size)):
+    T = _matrix(entry("T"), ((3,),))
+    norm = float(np.linalg.norm(T))
+    if norm < _METRES_T_NORM:
         raise CaptureError(
-            f"{path}: key `image_size` must be two positive integers [w, h], got {size}"
+            f"{entry('T').where} = {T.tolist()} (norm {norm:.3g}) looks like metres: the "
+            f"calibration must be in millimetres (T of norm {1000 * norm:.4g}); calibrate with "
+            "the board's square size in mm, or multiply T by 1000"
         )
-    return StereoRig.from_opencv(K1, D1, K2, D2, R, T, (int(size[0]), int(size[1])))
+    size, size_path = None, None
+    if "image_size" in data:
+        e = data["image_size"]
+        s = _matrix(e, ((2,),))
+        if np.any(s <= 0) or np.any(s != np.round(s)):
+            raise CaptureError(f"{e.where} must be two positive integers [w, h], got {s.tolist()}")
+        size, size_path = (int(s[0]), int(s[1])), e.path
+    return StereoRig.from_opencv(K1, D1, K2, D2, R, T, size), size_path
+
+
+def load_calibration(path: str | os.PathLike | Sequence[str | os.PathLike]) -> StereoRig:
+    """The `StereoRig` of a stereo calibration: one file, or several read together.
+
+    Each file is OpenCV FileStorage (YAML, XML or JSON, as ``cv2.FileStorage`` writes it) or,
+    for a ``.json`` file FileStorage cannot read, a plain JSON object of nested lists. Keys
+    K1, D1, K2, D2, R, T and optionally image_size [w, h], as ``cv2.stereoCalibrate``
+    returns them (X_right = R · X_left + T, T in mm; the world frame is the left camera's),
+    also under OpenCV's other names (M1, cameraMatrix1, distCoeffs1, ...); other keys are
+    ignored. R may be a 3×3 matrix or a Rodrigues vector. Without image_size the rig has
+    none. Several files are merged key by key; a key given twice must have the same value.
+
+    Raises `CaptureError` naming the file and key for a missing file or key, a matrix of the
+    wrong shape, a non-finite entry, an R that is not a rotation, a T shorter than 5 (a
+    baseline in metres) or a key given twice with different values.
+    """
+    return _read_calibration(path)[0]
 
 
 def save_calibration(path: str | os.PathLike, rig: StereoRig) -> None:
@@ -315,7 +468,7 @@ def load_capture(folder: str | os.PathLike) -> Capture:
     folder = Path(folder)
     if not folder.is_dir():
         raise CaptureError(f"{folder}: capture folder not found")
-    rig = load_calibration(folder / "calibration.yaml")
+    rig, size_path = _read_calibration(folder / "calibration.yaml")
     left = _read_gray(folder / "left.png")
     right = _read_gray(folder / "right.png")
     if left.shape != right.shape or left.dtype != right.dtype:
@@ -324,10 +477,12 @@ def load_capture(folder: str | os.PathLike) -> Capture:
             f"({right.shape[1]}×{right.shape[0]}, {right.dtype}) differ"
         )
     size = (left.shape[1], left.shape[0])
-    if rig.image_size != size:
+    if rig.image_size is None:
+        rig = StereoRig(rig.left, rig.right, size)
+    elif rig.image_size != size:
         raise CaptureError(
-            f"{folder}: calibration.yaml image_size {list(rig.image_size)} disagrees with "
-            f"left.png/right.png, which are {size[0]}×{size[1]} (w×h)"
+            f"{size_path}: key `image_size` {list(rig.image_size)} disagrees with "
+            f"left.png and right.png, which are {size[0]}×{size[1]} (w×h)"
         )
     cj = folder / "capture.json"
     if not cj.is_file():

@@ -231,7 +231,9 @@ def test_capture_image_errors(folder):
 
 def test_capture_image_size_disagreement_names_both(folder):
     save_calibration(folder / "calibration.yaml", canonical_rig())  # 1920×1080
-    with pytest.raises(CaptureError, match=r"image_size \[1920, 1080\].*64×48"):
+    with pytest.raises(
+        CaptureError, match=r"calibration.yaml: key `image_size` \[1920, 1080\].*64×48"
+    ):
         load_capture(folder)
 
 
@@ -268,3 +270,77 @@ def test_write_result_atomic_and_plain_json(tmp_path):
         write_result(path, {"bad": object()})
     assert json.loads(path.read_text()) == {"moments": 3}, "a failed write leaves the old file"
     assert [p.name for p in path.parent.iterdir()] == ["result.json"]
+
+
+# ---------------------------------------------------------------------------- rig layouts
+
+
+# ---------------------------------------------------------------------------- rig layouts
+def _write_fs(path, entries: dict) -> None:
+    """Write `entries` with cv2.FileStorage (YAML, XML or JSON as the suffix says)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    for key, value in entries.items():
+        fs.write(key, np.asarray(value, dtype=float))
+    fs.release()
+
+
+def _stereo_calib_layout(folder, c=None):
+    """OpenCV's stereo_calib sample's files: intrinsics.yml (M1 D1 M2 D2) and extrinsics.yml
+    (R T R1 R2 P1 P2 Q), without image_size, as cv2.stereoCalibrate and stereoRectify give."""
+    c = canonical_opencv() if c is None else c
+    R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
+        c["K1"], c["D1"], c["K2"], c["D2"], (W, H), c["R"], np.reshape(c["T"], (3, 1))
+    )
+    _write_fs(
+        folder / "intrinsics.yml", {"M1": c["K1"], "D1": c["D1"], "M2": c["K2"], "D2": c["D2"]}
+    )
+    _write_fs(
+        folder / "extrinsics.yml",
+        {"R": c["R"], "T": c["T"], "R1": R1, "R2": R2, "P1": P1, "P2": P2, "Q": Q},
+    )
+    return [folder / "intrinsics.yml", folder / "extrinsics.yml"]
+
+
+def test_stereo_calib_layout_read_together(tmp_path):
+    paths = _stereo_calib_layout(tmp_path)
+    rig = load_calibration(paths)
+    assert rig.image_size is None, "no image_size in the files: none invented"
+    _assert_same_rig(jaxblur.StereoRig(rig.left, rig.right, (W, H)), _small_rig())
+    with pytest.raises(CaptureError, match=r"intrinsics.yml: missing key `R`"):
+        load_calibration(paths[:1])
+
+
+def test_calibration_keys_given_twice(tmp_path):
+    paths = _stereo_calib_layout(tmp_path)
+    c = canonical_opencv()
+    # The same value twice (M1 in one file, K1 in another) is one key.
+    _write_fs(tmp_path / "again.yml", {"K1": c["K1"]})
+    load_calibration([*paths, tmp_path / "again.yml"])
+    K = c["K1"].copy()
+    K[0, 0] += 1.0
+    _write_fs(tmp_path / "other.yml", {"K1": K})
+    with pytest.raises(CaptureError, match=r"intrinsics.yml: key `M1` and .*other.yml: key `K1`"):
+        load_calibration([*paths, tmp_path / "other.yml"])
+    _write_fs(tmp_path / "both.yml", {**{k: c[k] for k in "RT"}, "K1": c["K1"], "M1": K})
+    with pytest.raises(CaptureError, match=r"both.yml: key `K1` and .*both.yml: key `M1`"):
+        load_calibration([tmp_path / "both.yml", paths[0]])
+
+
+@pytest.mark.parametrize("suffix", ["yml", "xml", "json"])
+def test_calibration_filestorage_formats(tmp_path, suffix):
+    c = canonical_opencv()
+    aliases = {"cameraMatrix1": c["K1"], "distCoeffs1": c["D1"], "cameraMatrix2": c["K2"]}
+    _write_fs(
+        tmp_path / f"calib.{suffix}", {**aliases, "distCoeffs2": c["D2"], "R": c["R"], "T": c["T"]}
+    )
+    rig = load_calibration(tmp_path / f"calib.{suffix}")
+    _assert_same_rig(jaxblur.StereoRig(rig.left, rig.right, (W, H)), _small_rig())
+
+
+def test_metres_translation_rejected(tmp_path):
+    c = canonical_opencv()
+    path = _json_calib(tmp_path, T=(np.asarray(c["T"]) / 1000.0).tolist())
+    with pytest.raises(CaptureError, match=r"key `T` = .* looks like metres.*millimetres") as e:
+        load_calibration(path)
+    assert str(path) in str(e.value)
