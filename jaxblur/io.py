@@ -5,17 +5,20 @@ The capture folder (docs/formats.md)::
     CAPTURE/
       calibration.yaml   K1, D1, K2, D2, R, T[, image_size [w, h]] (OpenCV FileStorage
                          YAML/XML/JSON or plain JSON; OpenCV's other names, M1, D1, M2, D2, ...)
-      left.png, right.png   grayscale, 8- or 16-bit
+      left.png, right.png   8- or 16-bit, gray or colour, any format OpenCV reads
       capture.json       {"target": {"kind": "dot", "radius_mm": 5.0, "polarity": "bright"},
-                          "moments": 16, "targets": [{"left_px": [u, v], "right_px": [u, v]}]}
+                          "moments": 16, "targets": [{"left_px": [u, v], "right_px": [u, v]}],
+                          "images": {"left": "...", "right": "..."}, "calibration": "..." | [...],
+                          "channel": "gray"|"red"|"green"|"blue", "saturation": 4095}
 
 Everything read is validated here, once, so that the numerical code never sees a malformed
 input: each problem raises `CaptureError` (a `ValueError`) naming the file and the key.
 
-Colour images are an error, not converted: the SMP model fits gray levels as the sensor
-recorded them, and a weighted RGB → gray conversion would invent levels (and rescale the
-noise) that the camera never produced. A 3-channel file whose channels are all identical
-(a gray image saved as RGB by some tool) carries no invented information and is accepted.
+A colour image is read through the channel capture.json names: one of its channels as
+recorded, or the luminance; without a channel it is an error (a weighted conversion invents
+levels, and rescales the noise, that the sensor never recorded, so it is the user's choice),
+except that a 3-channel file whose channels are all identical (a gray image saved as RGB by
+some tool) carries no invented information and is accepted.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import math
 import numbers
 import os
 import tempfile
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -359,13 +363,25 @@ def save_calibration(path: str | os.PathLike, rig: StereoRig) -> None:
 
 
 # ---------------------------------------------------------------------------- capture folder
+CHANNELS = ("gray", "red", "green", "blue")
+_BGR_INDEX = {"blue": 0, "green": 1, "red": 2}  # cv2.imread gives colour as B, G, R
+_GRAY_WEIGHTS = np.array([0.114, 0.587, 0.299])  # B, G, R: OpenCV's COLOR_BGR2GRAY
+_PLATEAU_MIN_PIXELS = 20
+_DEFAULT_FILES = {"calibration": "calibration.yaml", "left": "left.png", "right": "right.png"}
+
+
 @dataclass(frozen=True, eq=False)
 class Capture:
     """One validated capture folder.
 
-    `left` and `right` are float64 (H, W) gray levels as captured (0..255 or 0..65535);
-    `hints` is a list of ((u, v) left, (u, v) right) pixel pairs, or None when the capture
-    gives none (then every dot seen in both images is to be found).
+    `left` and `right` are float64 (H, W) gray levels in the file's units (0..255 or
+    0..65535; one channel, or the luminance, of a colour file as `channel` says);
+    `bit_depth` is the files' (8 or 16) and `saturation` the level at and above which a
+    pixel is clipped (the container's maximum unless capture.json says otherwise).
+    `image_paths` are the (left, right) files read and `calibration_paths` the calibration
+    files; `channel` is the channel setting (None when none was given). `hints` is a list of
+    ((u, v) left, (u, v) right) pixel pairs, or None when the capture gives none (then every
+    dot seen in both images is to be found).
     """
 
     folder: Path
@@ -373,6 +389,10 @@ class Capture:
     left: Float[np.ndarray, "H W"]
     right: Float[np.ndarray, "H W"]
     bit_depth: int
+    saturation: float
+    image_paths: tuple[Path, Path]
+    calibration_paths: tuple[Path, ...]
+    channel: str | None
     radius_mm: float
     polarity: str
     moments: int
@@ -384,38 +404,142 @@ class Capture:
         return (self.left.shape[1], self.left.shape[0])
 
 
-def _read_gray(path: Path) -> np.ndarray:
+def _is_jpeg(path: Path) -> bool:
+    with open(path, "rb") as f:
+        return f.read(3) == b"\xff\xd8\xff"
+
+
+def _read_raw(path: Path) -> np.ndarray:
+    """The file's samples as stored: uint8 or uint16, (H, W) or (H, W, 3) in BGR order."""
     if not path.is_file():
         raise CaptureError(f"{path}: image not found")
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise CaptureError(f"{path}: not a readable image")
     if img.dtype not in (np.uint8, np.uint16):
-        raise CaptureError(f"{path}: must be 8- or 16-bit, got {img.dtype}")
+        raise CaptureError(f"{path}: must be 8- or 16-bit unsigned integers, got {img.dtype}")
+    if _is_jpeg(path):
+        warnings.warn(
+            f"{path}: JPEG's lossy compression biases the fit (its block artefacts are "
+            "neither blur nor noise); save the camera's images losslessly (PNG, TIFF, BMP)",
+            UserWarning,
+            stacklevel=3,
+        )
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[..., 0]
     if img.ndim == 3:
-        if img.shape[2] == 1:
-            img = img[..., 0]
-        elif img.shape[2] == 3 and np.all(img == img[..., :1]):
-            img = img[..., 0]  # gray stored as RGB: nothing is invented by taking one channel
-        else:
+        if img.shape[2] not in (3, 4):
             raise CaptureError(
-                f"{path}: must be grayscale, got {img.shape[2]} channels that differ; "
-                "convert it to the camera's gray levels first"
+                f"{path}: must be gray or colour (3 channels), got {img.shape[2]} channels"
             )
+        img = img[..., :3]  # an alpha channel holds no gray levels
     return img
+
+
+def _warn_plateau(path: Path, values: np.ndarray, top: float) -> None:
+    """Warn where the image's maximum, below the container's, is a plateau: a sensor's clip.
+
+    A plateau: at least 20 pixels at the maximum, and at least twice as many as at the next
+    level below it that occurs (a clip piles up every level above it; noise does not).
+    """
+    v = values if values.ndim == 2 else values.max(axis=-1)  # a pixel's brightest channel
+    m = float(v.max())
+    if not 0 < m < top:
+        return
+    n = int(np.count_nonzero(v == m))
+    below = v[v < m]
+    n_next = int(np.count_nonzero(below == below.max())) if below.size else 0
+    if n >= _PLATEAU_MIN_PIXELS and n >= 2 * n_next:
+        warnings.warn(
+            f"{path}: {n} pixels sit at {m:g}, the image's maximum, below the file's {top:g}: "
+            f'this looks like a sensor\'s clip level, which is not masked; give "saturation": '
+            f"{m:g} in capture.json if it is one",
+            UserWarning,
+            stacklevel=4,
+        )
+
+
+def _to_gray(
+    path: Path, img: np.ndarray, channel: str | None, level: float, warn: bool
+) -> np.ndarray:
+    """The float64 (H, W) gray levels of a raw image, as `channel` says.
+
+    "gray" is the luminance with OpenCV's BGR → gray weights, in floating point; a pixel with
+    any channel at or above the saturation `level` is set to `level` (its luminance is
+    unknown, so it stays masked). `warn`: look for a clip plateau below the container's top.
+    """
+    top = float(np.iinfo(img.dtype).max)
+    if img.ndim == 2:
+        values = img
+    elif channel is None:
+        if not np.all(img == img[..., :1]):
+            raise CaptureError(
+                f"{path}: must be grayscale, got 3 channels that differ; "
+                '"channel" in capture.json ("gray", "red", "green" or "blue") selects one, '
+                "or convert it to the camera's gray levels first"
+            )
+        values = img[..., 0]  # gray stored as colour: nothing is invented by taking one channel
+    elif channel == "gray":
+        values = img
+    else:
+        values = img[..., _BGR_INDEX[channel]]
+    if warn:
+        _warn_plateau(path, values, top)
+    if values.ndim == 2:
+        return values.astype(np.float64)
+    gray = values.astype(np.float64) @ _GRAY_WEIGHTS
+    gray[np.any(values >= level, axis=-1)] = level
+    return gray
 
 
 def _is_number(x) -> bool:
     return isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(x)
 
 
-def _parse_capture_json(path: Path, data: Any, image_size: tuple[int, int] | None):
-    """(radius_mm, polarity, moments, hints) from capture.json's content, validated."""
+@dataclass(frozen=True)
+class _CaptureJson:
+    """capture.json's content, validated (file names as written, relative to the folder)."""
+
+    radius_mm: float
+    polarity: str
+    moments: int
+    hints: list[tuple[tuple[float, float], tuple[float, float]]] | None
+    left: str | None
+    right: str | None
+    calibration: tuple[str, ...] | None
+    channel: str | None
+    saturation: float | None
+
+
+def _file_name(path: Path, key: str, v: Any) -> str:
+    if not (isinstance(v, str) and v.strip()):
+        raise CaptureError(f"{path}: key `{key}` must be a file name (a string), got {v!r}")
+    return v
+
+
+def _channel(where: str, v: Any) -> str | None:
+    if v is not None and v not in CHANNELS:
+        raise CaptureError(
+            f"{where} must be one of {', '.join(map(json.dumps, CHANNELS))}, got {v!r}"
+        )
+    return v
+
+
+def _saturation(where: str, v: Any) -> float | None:
+    if v is not None and not (_is_number(v) and v > 0):
+        raise CaptureError(f"{where} must be a number > 0 (a level in the file's units), got {v!r}")
+    return None if v is None else float(v)
+
+
+def _parse_capture_json(path: Path, data: Any) -> _CaptureJson:
+    """capture.json's content, validated (the hints' bounds are checked by `_check_hints`)."""
     if not isinstance(data, dict):
-        raise CaptureError(f"{path}: must hold a JSON object")
+        raise CaptureError(f"{path}: must hold a JSON object, got {type(data).__name__}")
     target = data.get("target")
     if not isinstance(target, dict):
-        raise CaptureError(f"{path}: missing or malformed key `target` (an object)")
+        raise CaptureError(
+            f"{path}: missing or malformed key `target` (an object), got {_found(target)}"
+        )
     if target.get("kind") != "dot":
         raise CaptureError(f'{path}: key `target.kind` must be "dot", got {target.get("kind")!r}')
     radius = target.get("radius_mm")
@@ -433,7 +557,7 @@ def _parse_capture_json(path: Path, data: Any, image_size: tuple[int, int] | Non
     if data.get("targets") is not None:
         targets = data["targets"]
         if not isinstance(targets, list):
-            raise CaptureError(f"{path}: key `targets` must be a list")
+            raise CaptureError(f"{path}: key `targets` must be a list, got {_found(targets)}")
         hints = []
         for i, t in enumerate(targets):
             pair = []
@@ -444,46 +568,98 @@ def _parse_capture_json(path: Path, data: Any, image_size: tuple[int, int] | Non
                         f"{path}: key `targets[{i}].{side}` must be [u, v] (finite numbers), "
                         f"got {uv!r}"
                     )
-                if image_size is not None and not (
-                    -0.5 <= uv[0] <= image_size[0] - 0.5 and -0.5 <= uv[1] <= image_size[1] - 0.5
-                ):
-                    raise CaptureError(
-                        f"{path}: key `targets[{i}].{side}` = {uv} lies outside the "
-                        f"{image_size[0]}×{image_size[1]} image"
-                    )
                 pair.append((float(uv[0]), float(uv[1])))
             hints.append(tuple(pair))
-    return float(radius), polarity, moments, hints
+    left = right = None
+    images = data.get("images")
+    if images is not None:
+        if not isinstance(images, dict):
+            raise CaptureError(
+                f'{path}: key `images` must be an object {{"left": ..., "right": ...}}, '
+                f"got {_found(images)}"
+            )
+        for k in images:
+            if k not in ("left", "right"):
+                raise CaptureError(
+                    f"{path}: key `images.{k}` is not one of `images.left`, `images.right`"
+                )
+        if images.get("left") is not None:
+            left = _file_name(path, "images.left", images["left"])
+        if images.get("right") is not None:
+            right = _file_name(path, "images.right", images["right"])
+    calibration = data.get("calibration")
+    if calibration is not None:
+        if isinstance(calibration, list):
+            if not calibration:
+                raise CaptureError(f"{path}: key `calibration` must not be an empty list")
+            calibration = tuple(
+                _file_name(path, f"calibration[{i}]", c) for i, c in enumerate(calibration)
+            )
+        elif isinstance(calibration, str):
+            calibration = (_file_name(path, "calibration", calibration),)
+        else:
+            raise CaptureError(
+                f"{path}: key `calibration` must be a file name or a list of them, "
+                f"got {_found(calibration)}"
+            )
+    return _CaptureJson(
+        radius_mm=float(radius),
+        polarity=polarity,
+        moments=moments,
+        hints=hints,
+        left=left,
+        right=right,
+        calibration=calibration,
+        channel=_channel(f"{path}: key `channel`", data.get("channel")),
+        saturation=_saturation(f"{path}: key `saturation`", data.get("saturation")),
+    )
 
 
-def load_capture(folder: str | os.PathLike) -> Capture:
+def _check_hints(path: Path, hints, image_size: tuple[int, int]) -> None:
+    w, h = image_size
+    for i, pair in enumerate(hints or ()):
+        for side, (u, v) in zip(("left_px", "right_px"), pair, strict=True):
+            if not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5):
+                raise CaptureError(
+                    f"{path}: key `targets[{i}].{side}` = {[u, v]} lies outside the {w}×{h} image"
+                )
+
+
+def _rel(path: Path, folder: Path) -> str:
+    """`path` relative to `folder` where it lies inside it (for messages that name both)."""
+    try:
+        return str(path.relative_to(folder))
+    except ValueError:
+        return str(path)
+
+
+def load_capture(
+    folder: str | os.PathLike,
+    *,
+    left: str | os.PathLike | None = None,
+    right: str | os.PathLike | None = None,
+    calibration: str | os.PathLike | Sequence[str | os.PathLike] | None = None,
+    channel: str | None = None,
+    saturation: float | None = None,
+) -> Capture:
     """Read and validate a capture folder (the input contract of docs/formats.md).
 
-    Raises `CaptureError` naming the file (and key) for a missing or malformed file, a
-    colour or non-8/16-bit image, left and right images that differ in size or depth, a
-    calibration image_size that disagrees with the images, and any capture.json key out of
-    its contract (target.kind "dot", target.radius_mm > 0, target.polarity "bright" or
-    "dark", moments a positive integer (16 if absent), optional targets hints).
+    capture.json names the target and may name the files (``"images"``, ``"calibration"``,
+    relative to the folder; calibration.yaml, left.png and right.png by default), the
+    ``"channel"`` of colour images and the ``"saturation"`` level. The keywords override
+    capture.json (as `jaxblur fit`'s flags do); their paths are taken as given (relative to
+    the current directory, not the folder).
+
+    Raises `CaptureError` naming the file (and key) for a missing or malformed file, an
+    image that is not 8- or 16-bit, a colour image whose channels differ without a
+    channel, left and right images that differ in size or depth, a calibration image_size
+    that disagrees with the images, and any capture.json key out of its contract. Warns
+    (UserWarning) for a JPEG image, and where no saturation is given and an image's
+    maximum is a plateau of ≥ 20 pixels below the container's maximum (a sensor's clip).
     """
     folder = Path(folder)
     if not folder.is_dir():
         raise CaptureError(f"{folder}: capture folder not found")
-    rig, size_path = _read_calibration(folder / "calibration.yaml")
-    left = _read_gray(folder / "left.png")
-    right = _read_gray(folder / "right.png")
-    if left.shape != right.shape or left.dtype != right.dtype:
-        raise CaptureError(
-            f"{folder}: left.png ({left.shape[1]}×{left.shape[0]}, {left.dtype}) and right.png "
-            f"({right.shape[1]}×{right.shape[0]}, {right.dtype}) differ"
-        )
-    size = (left.shape[1], left.shape[0])
-    if rig.image_size is None:
-        rig = StereoRig(rig.left, rig.right, size)
-    elif rig.image_size != size:
-        raise CaptureError(
-            f"{size_path}: key `image_size` {list(rig.image_size)} disagrees with "
-            f"left.png and right.png, which are {size[0]}×{size[1]} (w×h)"
-        )
     cj = folder / "capture.json"
     if not cj.is_file():
         raise CaptureError(f"{cj}: not found")
@@ -491,17 +667,67 @@ def load_capture(folder: str | os.PathLike) -> Capture:
         data = json.loads(cj.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CaptureError(f"{cj}: not valid JSON ({e})") from e
-    radius, polarity, moments, hints = _parse_capture_json(cj, data, size)
+    spec = _parse_capture_json(cj, data)
+
+    if calibration is not None:
+        calib_paths = _calibration_paths(calibration)
+    else:
+        names = spec.calibration or (_DEFAULT_FILES["calibration"],)
+        calib_paths = tuple(folder / n for n in names)
+    lp, rp = (
+        Path(override) if override is not None else folder / (named or _DEFAULT_FILES[side])
+        for side, override, named in (("left", left, spec.left), ("right", right, spec.right))
+    )
+    if channel is not None:
+        channel = _channel("the `channel` override", channel)
+    else:
+        channel = spec.channel
+    if saturation is not None:
+        saturation = _saturation("the `saturation` override", saturation)
+        sat_where = "the `saturation` override"
+    else:
+        saturation, sat_where = spec.saturation, f"{cj}: key `saturation`"
+
+    rig, size_path = _read_calibration(calib_paths)
+    raw_l, raw_r = _read_raw(lp), _read_raw(rp)
+    if raw_l.shape[:2] != raw_r.shape[:2] or raw_l.dtype != raw_r.dtype:
+        raise CaptureError(
+            f"{folder}: {_rel(lp, folder)} ({raw_l.shape[1]}×{raw_l.shape[0]}, {raw_l.dtype}) "
+            f"and {_rel(rp, folder)} ({raw_r.shape[1]}×{raw_r.shape[0]}, {raw_r.dtype}) differ"
+        )
+    top = float(np.iinfo(raw_l.dtype).max)
+    bits = 8 if raw_l.dtype == np.uint8 else 16
+    if saturation is not None and saturation > top:
+        raise CaptureError(
+            f"{sat_where} = {saturation:g} exceeds the {bits}-bit images' maximum {top:g}"
+        )
+    level = top if saturation is None else saturation
+    warn = saturation is None
+    gl = _to_gray(lp, raw_l, channel, level, warn)
+    gr = _to_gray(rp, raw_r, channel, level, warn)
+    size = (gl.shape[1], gl.shape[0])
+    if rig.image_size is None:
+        rig = StereoRig(rig.left, rig.right, size)
+    elif rig.image_size != size:
+        raise CaptureError(
+            f"{size_path}: key `image_size` {list(rig.image_size)} disagrees with "
+            f"{_rel(lp, folder)} and {_rel(rp, folder)}, which are {size[0]}×{size[1]} (w×h)"
+        )
+    _check_hints(cj, spec.hints, size)
     return Capture(
         folder=folder,
         rig=rig,
-        left=left.astype(np.float64),
-        right=right.astype(np.float64),
-        bit_depth=8 if left.dtype == np.uint8 else 16,
-        radius_mm=radius,
-        polarity=polarity,
-        moments=moments,
-        hints=hints,
+        left=gl,
+        right=gr,
+        bit_depth=bits,
+        saturation=level,
+        image_paths=(lp, rp),
+        calibration_paths=calib_paths,
+        channel=channel,
+        radius_mm=spec.radius_mm,
+        polarity=spec.polarity,
+        moments=spec.moments,
+        hints=spec.hints,
     )
 
 
@@ -565,10 +791,12 @@ def write_capture(
 ) -> Path:
     """Write a capture folder that `load_capture` reads back (used by synth).
 
-    `left` and `right` are (H, W) uint8 or uint16 arrays, written as 8- or 16-bit PNGs as
-    their dtype says (quantise before calling: a float image is refused rather than
-    guessed at). `capture_json` is validated against the contract before anything is
-    written. A rig without image_size gets the images' size. Returns the folder.
+    The default layout: calibration.yaml, left.png, right.png and capture.json. `left` and
+    `right` are (H, W) uint8 or uint16 arrays, written as 8- or 16-bit PNGs as their dtype
+    says (quantise before calling: a float image is refused rather than guessed at).
+    `capture_json` is validated against the contract before anything is written (it may not
+    name other files than these). A rig without image_size gets the images' size. Returns
+    the folder.
     """
     folder = Path(folder)
     left, right = np.asarray(left), np.asarray(right)
@@ -586,7 +814,20 @@ def write_capture(
         rig = StereoRig(rig.left, rig.right, size)
     elif tuple(rig.image_size) != size:
         raise ValueError(f"`rig.image_size` {rig.image_size} disagrees with the images' {size}")
-    _parse_capture_json(folder / "capture.json", capture_json, size)
+    spec = _parse_capture_json(folder / "capture.json", capture_json)
+    _check_hints(folder / "capture.json", spec.hints, size)
+    named = {"left": spec.left, "right": spec.right, "calibration": spec.calibration}
+    for key, name in named.items():
+        if name not in (None, _DEFAULT_FILES[key], (_DEFAULT_FILES[key],)):
+            raise ValueError(
+                f"`capture_json` names {key} {name!r}, but write_capture writes "
+                f"{_DEFAULT_FILES[key]}"
+            )
+    top = float(np.iinfo(left.dtype).max)
+    if spec.saturation is not None and spec.saturation > top:
+        raise ValueError(
+            f"`capture_json`'s saturation {spec.saturation:g} exceeds the images' maximum {top:g}"
+        )
     folder.mkdir(parents=True, exist_ok=True)
     save_calibration(folder / "calibration.yaml", rig)
     for name, img in (("left", left), ("right", right)):

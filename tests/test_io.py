@@ -1,6 +1,7 @@
 """The capture folder contract, calibration files and results: round trips and every error."""
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -204,6 +205,7 @@ def test_capture_file_errors(folder, tmp_path):
     (folder / "capture.json").unlink()
     with pytest.raises(CaptureError, match="capture.json: not found"):
         load_capture(folder)
+    (folder / "capture.json").write_text(json.dumps(CAPTURE))
     (folder / "right.png").unlink()
     with pytest.raises(CaptureError, match="right.png: image not found"):
         load_capture(folder)
@@ -273,9 +275,6 @@ def test_write_result_atomic_and_plain_json(tmp_path):
 
 
 # ---------------------------------------------------------------------------- rig layouts
-
-
-# ---------------------------------------------------------------------------- rig layouts
 def _write_fs(path, entries: dict) -> None:
     """Write `entries` with cv2.FileStorage (YAML, XML or JSON as the suffix says)."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -300,6 +299,39 @@ def _stereo_calib_layout(folder, c=None):
         {"R": c["R"], "T": c["T"], "R1": R1, "R2": R2, "P1": P1, "P2": P2, "Q": Q},
     )
     return [folder / "intrinsics.yml", folder / "extrinsics.yml"]
+
+
+def _rig_capture(folder, left, right, ext, **keys):
+    """A capture folder in a rig's layout: images under cam0/ cam1/, stereo_calib's files."""
+    names = {"left": f"cam0/frame_000123.{ext}", "right": f"cam1/frame_000123.{ext}"}
+    for side, img in (("left", left), ("right", right)):
+        (folder / names[side]).parent.mkdir(parents=True, exist_ok=True)
+        assert cv2.imwrite(str(folder / names[side]), img)
+    _stereo_calib_layout(folder)
+    content = {
+        **CAPTURE,
+        "images": names,
+        "calibration": ["intrinsics.yml", "extrinsics.yml"],
+        **keys,
+    }
+    (folder / "capture.json").write_text(json.dumps(content))
+    return folder
+
+
+@pytest.mark.parametrize("ext, dtype", [("tiff", np.uint16), ("bmp", np.uint8)])
+def test_named_files_in_subfolders(tmp_path, ext, dtype):
+    left, right = _images(dtype)
+    cap = load_capture(_rig_capture(tmp_path, left, right, ext))
+    assert cap.image_paths == (
+        tmp_path / f"cam0/frame_000123.{ext}",
+        tmp_path / f"cam1/frame_000123.{ext}",
+    )
+    assert cap.calibration_paths == (tmp_path / "intrinsics.yml", tmp_path / "extrinsics.yml")
+    np.testing.assert_array_equal(cap.left, left)
+    np.testing.assert_array_equal(cap.right, right)
+    assert cap.bit_depth == (16 if dtype == np.uint16 else 8)
+    assert cap.saturation == np.iinfo(dtype).max
+    _assert_same_rig(cap.rig, _small_rig())  # image_size taken from the images
 
 
 def test_stereo_calib_layout_read_together(tmp_path):
@@ -338,9 +370,185 @@ def test_calibration_filestorage_formats(tmp_path, suffix):
     _assert_same_rig(jaxblur.StereoRig(rig.left, rig.right, (W, H)), _small_rig())
 
 
+def test_json_calibration_through_load_capture(folder):
+    c = canonical_opencv()
+    data = {k: np.asarray(v).tolist() for k, v in c.items() if k != "image_size"}
+    (folder / "calib.json").write_text(json.dumps(data))
+    (folder / "calibration.yaml").unlink()
+    (folder / "capture.json").write_text(json.dumps({**CAPTURE, "calibration": "calib.json"}))
+    cap = load_capture(folder)
+    assert cap.calibration_paths == (folder / "calib.json",)
+    _assert_same_rig(cap.rig, _small_rig())
+    # Plain JSON that OpenCV's parser refuses (NaN) is read as JSON, and its entry refused.
+    data["T"][0] = float("nan")
+    (folder / "calib.json").write_text(json.dumps(data))
+    with pytest.raises(CaptureError, match=r"calib.json: key `T` has a non-finite entry"):
+        load_capture(folder)
+
+
 def test_metres_translation_rejected(tmp_path):
     c = canonical_opencv()
     path = _json_calib(tmp_path, T=(np.asarray(c["T"]) / 1000.0).tolist())
     with pytest.raises(CaptureError, match=r"key `T` = .* looks like metres.*millimetres") as e:
         load_calibration(path)
     assert str(path) in str(e.value)
+
+
+def _colour(dtype=np.uint16):
+    rng = np.random.default_rng(1)
+    hi = 4000 if dtype == np.uint16 else 250
+    return rng.integers(0, hi, (H, W, 3)).astype(dtype)  # B, G, R as cv2 writes them
+
+
+def test_colour_channels(tmp_path):
+    left, right = _colour(), _colour()[::-1].copy()
+    folder = _rig_capture(tmp_path, left, right, "tiff")
+    with pytest.raises(CaptureError, match=r"frame_000123.tiff: must be grayscale.*\"channel\""):
+        load_capture(folder)
+    folder = _rig_capture(tmp_path, left, right, "tiff", channel="red")
+    cap = load_capture(folder)
+    np.testing.assert_array_equal(cap.left, left[..., 2])
+    np.testing.assert_array_equal(cap.right, right[..., 2])
+    assert cap.channel == "red"
+    cap = load_capture(folder, channel="gray")  # the keyword overrides capture.json
+    lum = left.astype(float) @ [0.114, 0.587, 0.299]
+    np.testing.assert_allclose(cap.left, lum, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(cap.left, cv2.cvtColor(left, cv2.COLOR_BGR2GRAY), atol=0.6)
+    np.testing.assert_array_equal(load_capture(folder, channel="blue").left, left[..., 0])
+    np.testing.assert_array_equal(load_capture(folder, channel="green").left, left[..., 1])
+
+
+def test_gray_luminance_keeps_clipped_pixels_masked(tmp_path):
+    left = _colour(np.uint8)
+    left[5, 7, 2] = 255  # red clipped: the luminance is unknown
+    folder = _rig_capture(tmp_path, left, left, "png", channel="gray")
+    cap = load_capture(folder)
+    assert cap.left[5, 7] == cap.saturation == 255
+    assert np.count_nonzero(cap.left >= 255) == 1
+
+
+def _twelve_bit(shift=0):
+    """A 12-bit camera's image in a 16-bit file: noisy background, a dot clipped at 4095."""
+    rng = np.random.default_rng(2)
+    v, u = np.mgrid[0:H, 0:W]
+    r = np.hypot(u - 30.0 - shift, v - 24.0)
+    img = 300.0 + 8000.0 * np.clip(7.0 - r, 0.0, 1.0) + rng.normal(0.0, 10.0, (H, W))
+    return np.clip(np.rint(img), 0, 4095).astype(np.uint16)
+
+
+def test_twelve_bit_saturation(tmp_path):
+    left, right = _twelve_bit(), _twelve_bit(2.5)
+    assert np.count_nonzero(left == 4095) >= 20
+    folder = _rig_capture(tmp_path, left, right, "tiff", saturation=4095)
+    cap = load_capture(folder)
+    assert (cap.bit_depth, cap.saturation) == (16, 4095.0)
+    assert load_capture(folder, saturation=4000).saturation == 4000.0
+    # Without "saturation": masked at the container's maximum, with a warning naming the file.
+    with pytest.warns(UserWarning) as record:
+        cap = load_capture(_no_saturation(folder))
+    assert cap.saturation == 65535.0
+    messages = [str(w.message) for w in record]
+    assert len(messages) == 2
+    for side, m in zip(("cam0", "cam1"), messages, strict=True):
+        assert f"{side}/frame_000123.tiff" in m and "4095" in m and '"saturation"' in m
+
+
+def _no_saturation(folder):
+    content = json.loads((folder / "capture.json").read_text())
+    content.pop("saturation", None)
+    (folder / "capture.json").write_text(json.dumps(content))
+    return folder
+
+
+def test_jpeg_warns(folder):
+    left, _ = _images()
+    cv2.imwrite(str(folder / "left.jpg"), left)
+    (folder / "capture.json").write_text(json.dumps({**CAPTURE, "images": {"left": "left.jpg"}}))
+    with pytest.warns(UserWarning, match=r"left.jpg: JPEG's lossy compression biases the fit"):
+        cap = load_capture(folder)
+    assert cap.image_paths == (folder / "left.jpg", folder / "right.png")
+
+
+def test_other_bit_depths_refused(folder):
+    left, _ = _images()
+    cv2.imwrite(str(folder / "left.tiff"), left.astype(np.float32))
+    (folder / "capture.json").write_text(json.dumps({**CAPTURE, "images": {"left": "left.tiff"}}))
+    with pytest.raises(CaptureError, match=r"left.tiff: must be 8- or 16-bit .*float32"):
+        load_capture(folder)
+
+
+def test_overrides_relative_to_the_current_directory(folder, tmp_path, monkeypatch):
+    left, right = _images()
+    (tmp_path / "elsewhere").mkdir()
+    cv2.imwrite(str(tmp_path / "elsewhere" / "l.png"), right)
+    save_calibration(tmp_path / "elsewhere" / "c.yaml", _small_rig())
+    monkeypatch.chdir(tmp_path)
+    cap = load_capture(folder, left="elsewhere/l.png", calibration="elsewhere/c.yaml")
+    assert cap.image_paths == (Path("elsewhere/l.png"), folder / "right.png")
+    assert cap.calibration_paths == (Path("elsewhere/c.yaml"),)
+    np.testing.assert_array_equal(cap.left, right)
+    cap = load_capture(folder, right="elsewhere/l.png", calibration=["elsewhere/c.yaml"])
+    np.testing.assert_array_equal(cap.right, right)
+    with pytest.raises(CaptureError, match="the `channel` override must be one of"):
+        load_capture(folder, channel="grey")
+    with pytest.raises(CaptureError, match="the `saturation` override must be a number > 0"):
+        load_capture(folder, saturation=-1)
+    with pytest.raises(CaptureError, match=r"the `saturation` override = 300 exceeds .* 255"):
+        load_capture(folder, saturation=300)
+    with pytest.raises(CaptureError, match=r"elsewhere/nope.png: image not found"):
+        load_capture(folder, left="elsewhere/nope.png")
+
+
+@pytest.mark.parametrize(
+    "keys, match",
+    [
+        ({"images": "left.tiff"}, "key `images` must be an object"),
+        ({"images": {"Left": "left.png"}}, r"key `images.Left` is not one of `images.left`"),
+        ({"images": {"left": 3}}, "key `images.left` must be a file name"),
+        ({"images": {"right": ""}}, "key `images.right` must be a file name"),
+        ({"calibration": 3}, "key `calibration` must be a file name or a list"),
+        ({"calibration": []}, "key `calibration` must not be an empty list"),
+        ({"calibration": ["a.yml", None]}, r"key `calibration\[1\]` must be a file name"),
+        ({"channel": "grey"}, "key `channel` must be one of"),
+        ({"channel": 1}, "key `channel` must be one of"),
+        ({"saturation": "4095"}, "key `saturation` must be a number > 0"),
+        ({"saturation": 0}, "key `saturation` must be a number > 0"),
+        ({"saturation": True}, "key `saturation` must be a number > 0"),
+        ({"saturation": 4095}, r"key `saturation` = 4095 exceeds the 8-bit images' maximum 255"),
+    ],
+)
+def test_capture_json_new_key_errors(folder, keys, match):
+    (folder / "capture.json").write_text(json.dumps({**CAPTURE, **keys}))
+    with pytest.raises(CaptureError, match=match) as e:
+        load_capture(folder)
+    assert "capture.json" in str(e.value)
+
+
+def test_named_files_missing(folder):
+    for keys, match in (
+        ({"images": {"right": "cam1/x.tiff"}}, r"cam1/x.tiff: image not found"),
+        (
+            {"calibration": ["calibration.yaml", "extra.yml"]},
+            "extra.yml: calibration file not found",
+        ),
+    ):
+        (folder / "capture.json").write_text(json.dumps({**CAPTURE, **keys}))
+        with pytest.raises(CaptureError, match=match):
+            load_capture(folder)
+
+
+def test_write_capture_writes_the_default_layout(tmp_path):
+    left, right = _images()
+    for keys in ({"images": {"left": "a.png"}}, {"calibration": "c.yml"}):
+        with pytest.raises(ValueError, match="write_capture writes"):
+            write_capture(tmp_path, _small_rig(), left, right, {**CAPTURE, **keys})
+    assert not any(tmp_path.iterdir())
+    named = {"images": {"left": "left.png", "right": "right.png"}, "saturation": 250}
+    write_capture(tmp_path, _small_rig(), left, right, {**CAPTURE, **named})
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "calibration.yaml",
+        "capture.json",
+        "left.png",
+        "right.png",
+    ]
+    assert load_capture(tmp_path).saturation == 250.0
