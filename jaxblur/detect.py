@@ -111,7 +111,8 @@ class Blob:
         touches_border: the blob reaches (within the dilation) the image border, so part of it
             may be outside the image: moments, ends and any fit are biased.
         saturated: some pixel of the blob is clipped at the end of the range the dot drives it
-            to (≥ 2^bit_depth − 1 for bright dots, ≤ 0 for dark ones).
+            to (≥ the saturation level, 2^bit_depth − 1 by default, for bright dots, ≤ 0 for
+            dark ones).
         polarity: "bright" or "dark".
     """
 
@@ -259,6 +260,7 @@ def detect_blobs(
     polarity: Polarity = "bright",
     *,
     bit_depth: int | None = None,
+    saturation: float | None = None,
     k_sigma: float = 5.0,
     contrast_fraction: float = 0.2,
     low_fraction: float = 0.02,
@@ -281,13 +283,19 @@ def detect_blobs(
 
     Dots fainter than `contrast_fraction` of the brightest one are not found, and two streaks
     that touch form one blob (its length is then meaningless): raise the fraction or split the
-    image. `bit_depth` (default: from the dtype, 8 for float images with values ≤ 255, else 16)
-    sets the saturation level.
+    image. `saturation` is the level at and above which a pixel is clipped (a 12-bit camera
+    in 16-bit files: 4095); by default 2^bit_depth − 1, with `bit_depth` (default: from the
+    dtype, 8 for float images with values ≤ 255, else 16).
     """
     a = _gray(image, "image")
     if polarity not in ("bright", "dark"):
         raise ValueError(f'`polarity` must be "bright" or "dark", got {polarity!r}')
-    top = _max_level(a, bit_depth)
+    if saturation is None:
+        top = _max_level(a, bit_depth)
+    elif not (math.isfinite(saturation) and saturation > 0):
+        raise ValueError(f"`saturation` must be a finite level > 0, got {saturation}")
+    else:
+        top = float(saturation)
     f = a.astype(np.float64)
     H, W = f.shape
     background, sigma = image_statistics(f)
@@ -664,6 +672,7 @@ def find_targets(
     hints: Sequence[Mapping | Sequence] | None = None,
     bit_depth: int | None = None,
     *,
+    saturation: float | None = None,
     names: tuple[str, str] = ("left image", "right image"),
     max_epipolar_px: float = 4.0,
     max_size_ratio: float | None = 2.5,
@@ -682,7 +691,9 @@ def find_targets(
 
     Targets whose blob touches the image border, is saturated or whose crop was clipped are
     returned with those `Target.flags`: the caller decides whether to skip them (with a
-    warning). `names` are used in messages, e.g. ``("left.png", "right.png")``.
+    warning); `saturation` (default 2^bit_depth − 1) is the level at and above which a pixel
+    is clipped (`detect_blobs`). `names` are used in messages, e.g. ``("left.png",
+    "right.png")``.
 
     Raises:
         DetectionError: no dot in one of the images, or no target at all (the message says
@@ -702,7 +713,9 @@ def find_targets(
                 )
     found = []
     for a, nm in ((L, nl), (Rt, nr)):
-        blobs = detect_blobs(a, polarity, bit_depth=bit_depth, **detect_kwargs)
+        blobs = detect_blobs(
+            a, polarity, bit_depth=bit_depth, saturation=saturation, **detect_kwargs
+        )
         if not blobs:
             bg, sigma = image_statistics(a)
             raise DetectionError(

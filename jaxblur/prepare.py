@@ -356,7 +356,7 @@ class PreparedCapture:
             np.asarray(D0),
             self.config,
             sizes=self.sizes,
-            levels=(0.0, float(2**cap.bit_depth - 1)),
+            levels=(0.0, float(cap.saturation)),
             gain=self.gain,
             psf_search=self.psf_search,
         )
@@ -388,7 +388,8 @@ def prepare_capture(
         capture.polarity,
         hints=capture.hints,
         bit_depth=capture.bit_depth,
-        names=(str(capture.folder / "left.png"), str(capture.folder / "right.png")),
+        saturation=capture.saturation,
+        names=(str(capture.image_paths[0]), str(capture.image_paths[1])),
     )
     skipped = [
         {"reason": s.reason, "hint": None if s.hint is None else np.asarray(s.hint).tolist()}

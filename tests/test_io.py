@@ -437,11 +437,17 @@ def _twelve_bit(shift=0):
 
 
 def test_twelve_bit_saturation(tmp_path):
+    from jaxblur.detect import detect_blobs
+
     left, right = _twelve_bit(), _twelve_bit(2.5)
     assert np.count_nonzero(left == 4095) >= 20
     folder = _rig_capture(tmp_path, left, right, "tiff", saturation=4095)
     cap = load_capture(folder)
     assert (cap.bit_depth, cap.saturation) == (16, 4095.0)
+    (blob,) = detect_blobs(cap.left, "bright", bit_depth=cap.bit_depth, saturation=cap.saturation)
+    assert blob.saturated
+    (blob,) = detect_blobs(cap.left, "bright", bit_depth=cap.bit_depth)
+    assert not blob.saturated, "at 65535 the clip is not seen"
     assert load_capture(folder, saturation=4000).saturation == 4000.0
     # Without "saturation": masked at the container's maximum, with a warning naming the file.
     with pytest.warns(UserWarning) as record:
