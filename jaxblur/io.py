@@ -3,18 +3,22 @@
 The capture folder (docs/formats.md)::
 
     CAPTURE/
-      calibration.yaml   OpenCV FileStorage YAML: K1, D1, K2, D2, R, T, image_size [w, h]
-      left.png, right.png   grayscale, 8- or 16-bit
+      calibration.yaml   K1, D1, K2, D2, R, T[, image_size [w, h]] (OpenCV FileStorage
+                         YAML/XML/JSON or plain JSON; OpenCV's other names, M1, D1, M2, D2, ...)
+      left.png, right.png   8- or 16-bit, gray or colour, any format OpenCV reads
       capture.json       {"target": {"kind": "dot", "radius_mm": 5.0, "polarity": "bright"},
-                          "moments": 16, "targets": [{"left_px": [u, v], "right_px": [u, v]}]}
+                          "moments": 16, "targets": [{"left_px": [u, v], "right_px": [u, v]}],
+                          "images": {"left": "...", "right": "..."}, "calibration": "..." | [...],
+                          "channel": "gray"|"red"|"green"|"blue", "saturation": 4095}
 
 Everything read is validated here, once, so that the numerical code never sees a malformed
 input: each problem raises `CaptureError` (a `ValueError`) naming the file and the key.
 
-Colour images are an error, not converted: the SMP model fits gray levels as the sensor
-recorded them, and a weighted RGB → gray conversion would invent levels (and rescale the
-noise) that the camera never produced. A 3-channel file whose channels are all identical
-(a gray image saved as RGB by some tool) carries no invented information and is accepted.
+A colour image is read through the channel capture.json names: one of its channels as
+recorded, or the luminance; without a channel it is an error (a weighted conversion invents
+levels, and rescales the noise, that the sensor never recorded, so it is the user's choice),
+except that a 3-channel file whose channels are all identical (a gray image saved as RGB by
+some tool) carries no invented information and is accepted.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import math
 import numbers
 import os
 import tempfile
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,59 +55,176 @@ __all__ = [
 ]
 
 _CALIB_KEYS = ("K1", "D1", "K2", "D2", "R", "T", "image_size")
+# The names OpenCV's samples (stereo_calib: M1 D1 M2 D2 in intrinsics.yml, R T in
+# extrinsics.yml) and users of cv2.stereoCalibrate write each key under.
+_ALIASES: dict[str, tuple[str, ...]] = {
+    "K1": ("K1", "M1", "cameraMatrix1", "cameraMatrixL"),
+    "D1": ("D1", "distCoeffs1", "distortionCoefficients1", "distCoeffsL"),
+    "K2": ("K2", "M2", "cameraMatrix2", "cameraMatrixR"),
+    "D2": ("D2", "distCoeffs2", "distortionCoefficients2", "distCoeffsR"),
+    "R": ("R",),
+    "T": ("T",),
+    "image_size": ("image_size", "imageSize"),
+}
+# Below this norm (mm) T is a stereo baseline in metres: a rig's ≥ 0.1 m is ≥ 100 in mm.
+_METRES_T_NORM = 5.0
 
 
 class CaptureError(ValueError):
     """A capture folder, calibration or result file that breaks the contract of docs/formats.md."""
 
 
+def _found(x: Any, limit: int = 80) -> str:
+    """A short repr of a value found where something else was expected."""
+    if isinstance(x, np.ndarray):
+        x = x.tolist()
+    s = repr(x)
+    return s if len(s) <= limit else s[: limit - 1] + "…"
+
+
 # ---------------------------------------------------------------------------- calibration
-def _read_filestorage(path: Path) -> dict[str, Any]:
+def _node_value(node) -> Any:
+    """A FileStorage node as plain values: an opencv-matrix as an array, sequences as lists."""
+    if node.isMap():
+        try:
+            m = node.mat()
+        except cv2.error:
+            m = None
+        if m is not None:
+            return np.asarray(m)
+        return {k: _node_value(node.getNode(k)) for k in node.keys()}
+    if node.isSeq():
+        return [_node_value(node.at(i)) for i in range(node.size())]
+    if node.isInt() or node.isReal():
+        return node.real()
+    if node.isString():
+        return node.string()
+    return None
+
+
+def _read_filestorage(path: Path) -> tuple[dict[str, Any] | None, str]:
+    """(the top-level keys of an OpenCV FileStorage file, ""), or (None, why OpenCV could not
+    read it)."""
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     except (cv2.error, SystemError) as e:
-        # OpenCV raises cv2.error chained into a SystemError on a YAML syntax error.
+        # OpenCV raises cv2.error chained into a SystemError on a syntax error.
         cause = e.__cause__ if e.__cause__ is not None else e
-        raise CaptureError(f"{path}: not a readable OpenCV FileStorage file ({cause})") from e
-    if not fs.isOpened():
-        raise CaptureError(f"{path}: OpenCV FileStorage could not open it")
-    out: dict[str, Any] = {}
+        return None, str(cause).strip()
     try:
-        for key in _CALIB_KEYS:
-            node = fs.getNode(key)
-            if node.empty():
-                continue
-            if node.isSeq():
-                out[key] = [node.at(i).real() for i in range(node.size())]
-            elif node.isMap():
-                out[key] = node.mat()
-            elif node.isReal() or node.isInt():
-                out[key] = node.real()
-            else:
-                raise CaptureError(f"{path}: key `{key}` is neither a matrix nor a list")
+        if not fs.isOpened():
+            return None, "OpenCV FileStorage could not open it"
+        root = fs.root()
+        if not root.isMap():
+            return None, "its top level is not a map of keys"
+        return {k: _node_value(fs.getNode(k)) for k in root.keys()}, ""
     finally:
         fs.release()
-    return out
 
 
-def _read_json_calibration(path: Path) -> dict[str, Any]:
+def _opencv_matrix_json(path: Path, key: str, v: Any) -> Any:
+    """An OpenCV-JSON matrix ({"type_id": "opencv-matrix", rows, cols, data}) as an array."""
+    if not (isinstance(v, dict) and v.get("type_id") == "opencv-matrix"):
+        return v
+    rows, cols, data = v.get("rows"), v.get("cols"), v.get("data")
     try:
-        data = json.loads(path.read_text())
+        return np.asarray(data, dtype=np.float64).reshape(int(rows), int(cols))
+    except (TypeError, ValueError) as e:
+        raise CaptureError(
+            f"{path}: key `{key}` is a malformed opencv-matrix (rows {rows!r}, cols {cols!r}, "
+            f"data {_found(data)})"
+        ) from e
+
+
+def _read_calibration_file(path: Path) -> dict[str, Any]:
+    """Every top-level key of one calibration file.
+
+    One rule for every format: OpenCV FileStorage first (YAML, XML, JSON, as cv2.FileStorage
+    writes them); a ``.json`` file that FileStorage cannot read is read as plain JSON.
+    """
+    if not path.is_file():
+        raise CaptureError(f"{path}: calibration file not found")
+    data, why = _read_filestorage(path)
+    if data:
+        return data
+    if path.suffix.lower() != ".json":
+        raise CaptureError(
+            f"{path}: not a readable OpenCV FileStorage file ({why or 'it holds no keys'})"
+        )
+    try:
+        plain = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CaptureError(f"{path}: not valid JSON ({e})") from e
-    if not isinstance(data, dict):
-        raise CaptureError(f"{path}: must hold a JSON object with keys {', '.join(_CALIB_KEYS)}")
-    return data
+    if not isinstance(plain, dict):
+        raise CaptureError(
+            f"{path}: must hold a JSON object with keys {', '.join(_CALIB_KEYS)}, "
+            f"got {type(plain).__name__}"
+        )
+    return {k: _opencv_matrix_json(path, k, v) for k, v in plain.items()}
 
 
-def _matrix(path: Path, data: dict, key: str, shapes: tuple[tuple[int, ...], ...]) -> np.ndarray:
-    """data[key] as a finite float64 array of one of `shapes` (flattened when 1-D is asked)."""
-    if key not in data or data[key] is None:
-        raise CaptureError(f"{path}: missing key `{key}`")
+def _same_value(a: Any, b: Any) -> bool:
     try:
-        a = np.asarray(data[key], dtype=np.float64)
+        fa = np.asarray(a, dtype=np.float64).ravel()
+        fb = np.asarray(b, dtype=np.float64).ravel()
+    except (TypeError, ValueError):
+        return _found(a, 10**6) == _found(b, 10**6)
+    return bool(np.array_equal(fa, fb, equal_nan=True))
+
+
+@dataclass(frozen=True)
+class _Entry:
+    """One calibration key as found: its value, the file and the name it was given there."""
+
+    value: Any
+    path: Path
+    name: str
+
+    @property
+    def where(self) -> str:
+        return f"{self.path}: key `{self.name}`"
+
+
+def _merged_calibration(paths: Sequence[Path]) -> dict[str, _Entry]:
+    """The calibration keys of one or more files read together, under their canonical names.
+
+    A key found twice (under two aliases in one file, or in two files) must have the same
+    value each time.
+    """
+    merged: dict[str, _Entry] = {}
+    for path in paths:
+        data = _read_calibration_file(path)
+        for key, names in _ALIASES.items():
+            for name in names:
+                if name not in data or data[name] is None:
+                    continue
+                new = _Entry(data[name], path, name)
+                old = merged.get(key)
+                if old is None:
+                    merged[key] = new
+                elif not _same_value(old.value, new.value):
+                    raise CaptureError(
+                        f"{old.where} and {new.where} disagree ({_found(old.value)} against "
+                        f"{_found(new.value)}): the key is given twice with different values"
+                    )
+    return merged
+
+
+def _missing(paths: Sequence[Path], key: str) -> CaptureError:
+    files = ", ".join(str(p) for p in paths)
+    names = _ALIASES[key]
+    also = f" (read under any of {', '.join(names)})" if len(names) > 1 else ""
+    return CaptureError(f"{files}: missing key `{key}`{also}")
+
+
+def _matrix(entry: _Entry, shapes: tuple[tuple[int, ...], ...]) -> np.ndarray:
+    """entry's value as a finite float64 array of one of `shapes` (flattened when 1-D is asked)."""
+    try:
+        a = np.asarray(entry.value, dtype=np.float64)
     except (TypeError, ValueError) as e:
-        raise CaptureError(f"{path}: key `{key}` is not a numeric matrix ({e})") from e
+        raise CaptureError(
+            f"{entry.where} is not a numeric matrix, got {_found(entry.value)}"
+        ) from e
     for shape in shapes:
         if len(shape) == 1 and a.size == shape[0] and (a.ndim == 1 or 1 in a.shape):
             a = a.reshape(shape)
@@ -111,68 +233,102 @@ def _matrix(path: Path, data: dict, key: str, shapes: tuple[tuple[int, ...], ...
             break
     else:
         want = " or ".join("×".join(map(str, s)) for s in shapes)
-        raise CaptureError(f"{path}: key `{key}` must be {want}, got shape {a.shape}")
+        raise CaptureError(f"{entry.where} must be {want}, got shape {a.shape}")
     if not np.all(np.isfinite(a)):
-        raise CaptureError(f"{path}: key `{key}` has a non-finite entry: {a.tolist()}")
+        raise CaptureError(f"{entry.where} has a non-finite entry: {a.tolist()}")
     return a
 
 
-def _check_K(path: Path, key: str, K: np.ndarray) -> None:
+def _check_K(entry: _Entry, K: np.ndarray) -> None:
     if not (K[0, 0] > 0 and K[1, 1] > 0):
-        raise CaptureError(
-            f"{path}: key `{key}` must have positive fx, fy, got {K[0, 0]}, {K[1, 1]}"
-        )
+        raise CaptureError(f"{entry.where} must have positive fx, fy, got {K[0, 0]}, {K[1, 1]}")
     if K[1, 0] != 0 or np.any(K[2] != (0.0, 0.0, 1.0)):
-        raise CaptureError(f"{path}: key `{key}` must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+        raise CaptureError(
+            f"{entry.where} must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}"
+        )
 
 
-def _dist(path: Path, data: dict, key: str) -> np.ndarray:
-    d = _matrix(path, data, key, ((4,), (5,), (8,), (12,), (14,)))
+def _dist(entry: _Entry) -> np.ndarray:
+    d = _matrix(entry, ((4,), (5,), (8,), (12,), (14,)))
     if d.size > 5 and np.any(d[5:] != 0):
         # The rational, thin-prism and tilt terms are not modelled: refuse rather than drop.
         raise CaptureError(
-            f"{path}: key `{key}` has {d.size} coefficients with non-zero terms beyond k3; "
-            "jaxblur models (k1, k2, p1, p2, k3) only"
+            f"{entry.where} has {d.size} coefficients with non-zero terms beyond k3 "
+            f"({d[5:].tolist()}); jaxblur models (k1, k2, p1, p2, k3) only"
         )
     return d[:5]
 
 
-def load_calibration(path: str | os.PathLike) -> StereoRig:
-    """The `StereoRig` of a stereo calibration file (OpenCV FileStorage YAML, or JSON).
+def _calibration_paths(path: str | os.PathLike | Sequence[str | os.PathLike]) -> tuple[Path, ...]:
+    if isinstance(path, (str, os.PathLike)):
+        return (Path(path),)
+    paths = tuple(Path(p) for p in path)
+    if not paths:
+        raise CaptureError("no calibration file given (an empty list)")
+    return paths
 
-    Keys K1, D1, K2, D2, R, T and image_size [w, h], as ``cv2.stereoCalibrate`` returns
-    them (X_right = R · X_left + T, T in mm); the world frame is the left camera's. R may be
-    a 3×3 matrix or a Rodrigues vector. A ``.json`` file holds the same keys as nested lists.
-    Raises `CaptureError` naming the file and key for a missing file or key, a matrix of the
-    wrong shape, a non-finite entry or an R that is not a rotation.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise CaptureError(f"{path}: calibration file not found")
-    data = (
-        _read_json_calibration(path) if path.suffix.lower() == ".json" else _read_filestorage(path)
-    )
-    K1 = _matrix(path, data, "K1", ((3, 3),))
-    K2 = _matrix(path, data, "K2", ((3, 3),))
-    _check_K(path, "K1", K1)
-    _check_K(path, "K2", K2)
-    D1 = _dist(path, data, "D1")
-    D2 = _dist(path, data, "D2")
-    R = _matrix(path, data, "R", ((3, 3), (3,)))
+
+def _read_calibration(
+    path: str | os.PathLike | Sequence[str | os.PathLike],
+) -> tuple[StereoRig, Path | None]:
+    """The rig of the calibration file(s), and the file its image_size came from (None: the
+    calibration gives none, and the rig has no image_size)."""
+    paths = _calibration_paths(path)
+    data = _merged_calibration(paths)
+
+    def entry(key: str) -> _Entry:
+        if key not in data:
+            raise _missing(paths, key)
+        return data[key]
+
+    K1 = _matrix(entry("K1"), ((3, 3),))
+    K2 = _matrix(entry("K2"), ((3, 3),))
+    _check_K(entry("K1"), K1)
+    _check_K(entry("K2"), K2)
+    D1 = _dist(entry("D1"))
+    D2 = _dist(entry("D2"))
+    R = _matrix(entry("R"), ((3, 3), (3,)))
     if R.shape == (3, 3):
         err = np.abs(R.T @ R - np.eye(3)).max()
         if err > 1e-6 or np.linalg.det(R) < 0:
             raise CaptureError(
-                f"{path}: key `R` is not a rotation matrix (|RᵀR − I| = {err:.2g}, "
+                f"{entry('R').where} is not a rotation matrix (|RᵀR − I| = {err:.2g}, "
                 f"det = {np.linalg.det(R):.6g})"
             )
-    T = _matrix(path, data, "T", ((3,),))
-    size = _matrix(path, data, "image_size", ((2,),))
-    if np.any(size <= 0) or np.any(size != np.round(size)):
+    T = _matrix(entry("T"), ((3,),))
+    norm = float(np.linalg.norm(T))
+    if norm < _METRES_T_NORM:
         raise CaptureError(
-            f"{path}: key `image_size` must be two positive integers [w, h], got {size}"
+            f"{entry('T').where} = {T.tolist()} (norm {norm:.3g}) looks like metres: the "
+            f"calibration must be in millimetres (T of norm {1000 * norm:.4g}); calibrate with "
+            "the board's square size in mm, or multiply T by 1000"
         )
-    return StereoRig.from_opencv(K1, D1, K2, D2, R, T, (int(size[0]), int(size[1])))
+    size, size_path = None, None
+    if "image_size" in data:
+        e = data["image_size"]
+        s = _matrix(e, ((2,),))
+        if np.any(s <= 0) or np.any(s != np.round(s)):
+            raise CaptureError(f"{e.where} must be two positive integers [w, h], got {s.tolist()}")
+        size, size_path = (int(s[0]), int(s[1])), e.path
+    return StereoRig.from_opencv(K1, D1, K2, D2, R, T, size), size_path
+
+
+def load_calibration(path: str | os.PathLike | Sequence[str | os.PathLike]) -> StereoRig:
+    """The `StereoRig` of a stereo calibration: one file, or several read together.
+
+    Each file is OpenCV FileStorage (YAML, XML or JSON, as ``cv2.FileStorage`` writes it) or,
+    for a ``.json`` file FileStorage cannot read, a plain JSON object of nested lists. Keys
+    K1, D1, K2, D2, R, T and optionally image_size [w, h], as ``cv2.stereoCalibrate``
+    returns them (X_right = R · X_left + T, T in mm; the world frame is the left camera's),
+    also under OpenCV's other names (M1, cameraMatrix1, distCoeffs1, ...); other keys are
+    ignored. R may be a 3×3 matrix or a Rodrigues vector. Without image_size the rig has
+    none. Several files are merged key by key; a key given twice must have the same value.
+
+    Raises `CaptureError` naming the file and key for a missing file or key, a matrix of the
+    wrong shape, a non-finite entry, an R that is not a rotation, a T shorter than 5 (a
+    baseline in metres) or a key given twice with different values.
+    """
+    return _read_calibration(path)[0]
 
 
 def save_calibration(path: str | os.PathLike, rig: StereoRig) -> None:
@@ -211,13 +367,25 @@ def save_calibration(path: str | os.PathLike, rig: StereoRig) -> None:
 
 
 # ---------------------------------------------------------------------------- capture folder
+CHANNELS = ("gray", "red", "green", "blue")
+_BGR_INDEX = {"blue": 0, "green": 1, "red": 2}  # cv2.imread gives colour as B, G, R
+_GRAY_WEIGHTS = np.array([0.114, 0.587, 0.299])  # B, G, R: OpenCV's COLOR_BGR2GRAY
+_PLATEAU_MIN_PIXELS = 20
+_DEFAULT_FILES = {"calibration": "calibration.yaml", "left": "left.png", "right": "right.png"}
+
+
 @dataclass(frozen=True, eq=False)
 class Capture:
     """One validated capture folder.
 
-    `left` and `right` are float64 (H, W) gray levels as captured (0..255 or 0..65535);
-    `hints` is a list of ((u, v) left, (u, v) right) pixel pairs, or None when the capture
-    gives none (then every dot seen in both images is to be found).
+    `left` and `right` are float64 (H, W) gray levels in the file's units (0..255 or
+    0..65535; one channel, or the luminance, of a colour file as `channel` says);
+    `bit_depth` is the files' (8 or 16) and `saturation` the level at and above which a
+    pixel is clipped (the container's maximum unless capture.json says otherwise).
+    `image_paths` are the (left, right) files read and `calibration_paths` the calibration
+    files; `channel` is the channel setting (None when none was given). `hints` is a list of
+    ((u, v) left, (u, v) right) pixel pairs, or None when the capture gives none (then every
+    dot seen in both images is to be found).
     """
 
     folder: Path
@@ -225,6 +393,10 @@ class Capture:
     left: Float[np.ndarray, "H W"]
     right: Float[np.ndarray, "H W"]
     bit_depth: int
+    saturation: float
+    image_paths: tuple[Path, Path]
+    calibration_paths: tuple[Path, ...]
+    channel: str | None
     radius_mm: float
     polarity: str
     moments: int
@@ -236,38 +408,142 @@ class Capture:
         return (self.left.shape[1], self.left.shape[0])
 
 
-def _read_gray(path: Path) -> np.ndarray:
+def _is_jpeg(path: Path) -> bool:
+    with open(path, "rb") as f:
+        return f.read(3) == b"\xff\xd8\xff"
+
+
+def _read_raw(path: Path) -> np.ndarray:
+    """The file's samples as stored: uint8 or uint16, (H, W) or (H, W, 3) in BGR order."""
     if not path.is_file():
         raise CaptureError(f"{path}: image not found")
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise CaptureError(f"{path}: not a readable image")
     if img.dtype not in (np.uint8, np.uint16):
-        raise CaptureError(f"{path}: must be 8- or 16-bit, got {img.dtype}")
+        raise CaptureError(f"{path}: must be 8- or 16-bit unsigned integers, got {img.dtype}")
+    if _is_jpeg(path):
+        warnings.warn(
+            f"{path}: JPEG's lossy compression biases the fit (its block artefacts are "
+            "neither blur nor noise); save the camera's images losslessly (PNG, TIFF, BMP)",
+            UserWarning,
+            stacklevel=3,
+        )
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[..., 0]
     if img.ndim == 3:
-        if img.shape[2] == 1:
-            img = img[..., 0]
-        elif img.shape[2] == 3 and np.all(img == img[..., :1]):
-            img = img[..., 0]  # gray stored as RGB: nothing is invented by taking one channel
-        else:
+        if img.shape[2] not in (3, 4):
             raise CaptureError(
-                f"{path}: must be grayscale, got {img.shape[2]} channels that differ; "
-                "convert it to the camera's gray levels first"
+                f"{path}: must be gray or colour (3 channels), got {img.shape[2]} channels"
             )
+        img = img[..., :3]  # an alpha channel holds no gray levels
     return img
+
+
+def _warn_plateau(path: Path, values: np.ndarray, top: float) -> None:
+    """Warn where the image's maximum, below the container's, is a plateau: a sensor's clip.
+
+    A plateau: at least 20 pixels at the maximum, and at least twice as many as at the next
+    level below it that occurs (a clip piles up every level above it; noise does not).
+    """
+    v = values if values.ndim == 2 else values.max(axis=-1)  # a pixel's brightest channel
+    m = float(v.max())
+    if not 0 < m < top:
+        return
+    n = int(np.count_nonzero(v == m))
+    below = v[v < m]
+    n_next = int(np.count_nonzero(below == below.max())) if below.size else 0
+    if n >= _PLATEAU_MIN_PIXELS and n >= 2 * n_next:
+        warnings.warn(
+            f"{path}: {n} pixels sit at {m:g}, the image's maximum, below the file's {top:g}: "
+            f'this looks like a sensor\'s clip level, which is not masked; give "saturation": '
+            f"{m:g} in capture.json if it is one",
+            UserWarning,
+            stacklevel=4,
+        )
+
+
+def _to_gray(
+    path: Path, img: np.ndarray, channel: str | None, level: float, warn: bool
+) -> np.ndarray:
+    """The float64 (H, W) gray levels of a raw image, as `channel` says.
+
+    "gray" is the luminance with OpenCV's BGR → gray weights, in floating point; a pixel with
+    any channel at or above the saturation `level` is set to `level` (its luminance is
+    unknown, so it stays masked). `warn`: look for a clip plateau below the container's top.
+    """
+    top = float(np.iinfo(img.dtype).max)
+    if img.ndim == 2:
+        values = img
+    elif channel is None:
+        if not np.all(img == img[..., :1]):
+            raise CaptureError(
+                f"{path}: must be grayscale, got 3 channels that differ; "
+                '"channel" in capture.json ("gray", "red", "green" or "blue") selects one, '
+                "or convert it to the camera's gray levels first"
+            )
+        values = img[..., 0]  # gray stored as colour: nothing is invented by taking one channel
+    elif channel == "gray":
+        values = img
+    else:
+        values = img[..., _BGR_INDEX[channel]]
+    if warn:
+        _warn_plateau(path, values, top)
+    if values.ndim == 2:
+        return values.astype(np.float64)
+    gray = values.astype(np.float64) @ _GRAY_WEIGHTS
+    gray[np.any(values >= level, axis=-1)] = level
+    return gray
 
 
 def _is_number(x) -> bool:
     return isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(x)
 
 
-def _parse_capture_json(path: Path, data: Any, image_size: tuple[int, int] | None):
-    """(radius_mm, polarity, moments, hints) from capture.json's content, validated."""
+@dataclass(frozen=True)
+class _CaptureJson:
+    """capture.json's content, validated (file names as written, relative to the folder)."""
+
+    radius_mm: float
+    polarity: str
+    moments: int
+    hints: list[tuple[tuple[float, float], tuple[float, float]]] | None
+    left: str | None
+    right: str | None
+    calibration: tuple[str, ...] | None
+    channel: str | None
+    saturation: float | None
+
+
+def _file_name(path: Path, key: str, v: Any) -> str:
+    if not (isinstance(v, str) and v.strip()):
+        raise CaptureError(f"{path}: key `{key}` must be a file name (a string), got {v!r}")
+    return v
+
+
+def _channel(where: str, v: Any) -> str | None:
+    if v is not None and v not in CHANNELS:
+        raise CaptureError(
+            f"{where} must be one of {', '.join(map(json.dumps, CHANNELS))}, got {v!r}"
+        )
+    return v
+
+
+def _saturation(where: str, v: Any) -> float | None:
+    if v is not None and not (_is_number(v) and v > 0):
+        raise CaptureError(f"{where} must be a number > 0 (a level in the file's units), got {v!r}")
+    return None if v is None else float(v)
+
+
+def _parse_capture_json(path: Path, data: Any) -> _CaptureJson:
+    """capture.json's content, validated (the hints' bounds are checked by `_check_hints`)."""
     if not isinstance(data, dict):
-        raise CaptureError(f"{path}: must hold a JSON object")
+        raise CaptureError(f"{path}: must hold a JSON object, got {type(data).__name__}")
     target = data.get("target")
     if not isinstance(target, dict):
-        raise CaptureError(f"{path}: missing or malformed key `target` (an object)")
+        raise CaptureError(
+            f"{path}: missing or malformed key `target` (an object), got {_found(target)}"
+        )
     if target.get("kind") != "dot":
         raise CaptureError(f'{path}: key `target.kind` must be "dot", got {target.get("kind")!r}')
     radius = target.get("radius_mm")
@@ -285,7 +561,7 @@ def _parse_capture_json(path: Path, data: Any, image_size: tuple[int, int] | Non
     if data.get("targets") is not None:
         targets = data["targets"]
         if not isinstance(targets, list):
-            raise CaptureError(f"{path}: key `targets` must be a list")
+            raise CaptureError(f"{path}: key `targets` must be a list, got {_found(targets)}")
         hints = []
         for i, t in enumerate(targets):
             pair = []
@@ -296,44 +572,98 @@ def _parse_capture_json(path: Path, data: Any, image_size: tuple[int, int] | Non
                         f"{path}: key `targets[{i}].{side}` must be [u, v] (finite numbers), "
                         f"got {uv!r}"
                     )
-                if image_size is not None and not (
-                    -0.5 <= uv[0] <= image_size[0] - 0.5 and -0.5 <= uv[1] <= image_size[1] - 0.5
-                ):
-                    raise CaptureError(
-                        f"{path}: key `targets[{i}].{side}` = {uv} lies outside the "
-                        f"{image_size[0]}×{image_size[1]} image"
-                    )
                 pair.append((float(uv[0]), float(uv[1])))
             hints.append(tuple(pair))
-    return float(radius), polarity, moments, hints
+    left = right = None
+    images = data.get("images")
+    if images is not None:
+        if not isinstance(images, dict):
+            raise CaptureError(
+                f'{path}: key `images` must be an object {{"left": ..., "right": ...}}, '
+                f"got {_found(images)}"
+            )
+        for k in images:
+            if k not in ("left", "right"):
+                raise CaptureError(
+                    f"{path}: key `images.{k}` is not one of `images.left`, `images.right`"
+                )
+        if images.get("left") is not None:
+            left = _file_name(path, "images.left", images["left"])
+        if images.get("right") is not None:
+            right = _file_name(path, "images.right", images["right"])
+    calibration = data.get("calibration")
+    if calibration is not None:
+        if isinstance(calibration, list):
+            if not calibration:
+                raise CaptureError(f"{path}: key `calibration` must not be an empty list")
+            calibration = tuple(
+                _file_name(path, f"calibration[{i}]", c) for i, c in enumerate(calibration)
+            )
+        elif isinstance(calibration, str):
+            calibration = (_file_name(path, "calibration", calibration),)
+        else:
+            raise CaptureError(
+                f"{path}: key `calibration` must be a file name or a list of them, "
+                f"got {_found(calibration)}"
+            )
+    return _CaptureJson(
+        radius_mm=float(radius),
+        polarity=polarity,
+        moments=moments,
+        hints=hints,
+        left=left,
+        right=right,
+        calibration=calibration,
+        channel=_channel(f"{path}: key `channel`", data.get("channel")),
+        saturation=_saturation(f"{path}: key `saturation`", data.get("saturation")),
+    )
 
 
-def load_capture(folder: str | os.PathLike) -> Capture:
+def _check_hints(path: Path, hints, image_size: tuple[int, int]) -> None:
+    w, h = image_size
+    for i, pair in enumerate(hints or ()):
+        for side, (u, v) in zip(("left_px", "right_px"), pair, strict=True):
+            if not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5):
+                raise CaptureError(
+                    f"{path}: key `targets[{i}].{side}` = {[u, v]} lies outside the {w}×{h} image"
+                )
+
+
+def _rel(path: Path, folder: Path) -> str:
+    """`path` relative to `folder` where it lies inside it (for messages that name both)."""
+    try:
+        return str(path.relative_to(folder))
+    except ValueError:
+        return str(path)
+
+
+def load_capture(
+    folder: str | os.PathLike,
+    *,
+    left: str | os.PathLike | None = None,
+    right: str | os.PathLike | None = None,
+    calibration: str | os.PathLike | Sequence[str | os.PathLike] | None = None,
+    channel: str | None = None,
+    saturation: float | None = None,
+) -> Capture:
     """Read and validate a capture folder (the input contract of docs/formats.md).
 
-    Raises `CaptureError` naming the file (and key) for a missing or malformed file, a
-    colour or non-8/16-bit image, left and right images that differ in size or depth, a
-    calibration image_size that disagrees with the images, and any capture.json key out of
-    its contract (target.kind "dot", target.radius_mm > 0, target.polarity "bright" or
-    "dark", moments a positive integer (16 if absent), optional targets hints).
+    capture.json names the target and may name the files (``"images"``, ``"calibration"``,
+    relative to the folder; calibration.yaml, left.png and right.png by default), the
+    ``"channel"`` of colour images and the ``"saturation"`` level. The keywords override
+    capture.json (as `jaxblur fit`'s flags do); their paths are taken as given (relative to
+    the current directory, not the folder).
+
+    Raises `CaptureError` naming the file (and key) for a missing or malformed file, an
+    image that is not 8- or 16-bit, a colour image whose channels differ without a
+    channel, left and right images that differ in size or depth, a calibration image_size
+    that disagrees with the images, and any capture.json key out of its contract. Warns
+    (UserWarning) for a JPEG image, and where no saturation is given and an image's
+    maximum is a plateau of ≥ 20 pixels below the container's maximum (a sensor's clip).
     """
     folder = Path(folder)
     if not folder.is_dir():
         raise CaptureError(f"{folder}: capture folder not found")
-    rig = load_calibration(folder / "calibration.yaml")
-    left = _read_gray(folder / "left.png")
-    right = _read_gray(folder / "right.png")
-    if left.shape != right.shape or left.dtype != right.dtype:
-        raise CaptureError(
-            f"{folder}: left.png ({left.shape[1]}×{left.shape[0]}, {left.dtype}) and right.png "
-            f"({right.shape[1]}×{right.shape[0]}, {right.dtype}) differ"
-        )
-    size = (left.shape[1], left.shape[0])
-    if rig.image_size != size:
-        raise CaptureError(
-            f"{folder}: calibration.yaml image_size {list(rig.image_size)} disagrees with "
-            f"left.png/right.png, which are {size[0]}×{size[1]} (w×h)"
-        )
     cj = folder / "capture.json"
     if not cj.is_file():
         raise CaptureError(f"{cj}: not found")
@@ -341,17 +671,67 @@ def load_capture(folder: str | os.PathLike) -> Capture:
         data = json.loads(cj.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CaptureError(f"{cj}: not valid JSON ({e})") from e
-    radius, polarity, moments, hints = _parse_capture_json(cj, data, size)
+    spec = _parse_capture_json(cj, data)
+
+    if calibration is not None:
+        calib_paths = _calibration_paths(calibration)
+    else:
+        names = spec.calibration or (_DEFAULT_FILES["calibration"],)
+        calib_paths = tuple(folder / n for n in names)
+    lp, rp = (
+        Path(override) if override is not None else folder / (named or _DEFAULT_FILES[side])
+        for side, override, named in (("left", left, spec.left), ("right", right, spec.right))
+    )
+    if channel is not None:
+        channel = _channel("the `channel` override", channel)
+    else:
+        channel = spec.channel
+    if saturation is not None:
+        saturation = _saturation("the `saturation` override", saturation)
+        sat_where = "the `saturation` override"
+    else:
+        saturation, sat_where = spec.saturation, f"{cj}: key `saturation`"
+
+    rig, size_path = _read_calibration(calib_paths)
+    raw_l, raw_r = _read_raw(lp), _read_raw(rp)
+    if raw_l.shape[:2] != raw_r.shape[:2] or raw_l.dtype != raw_r.dtype:
+        raise CaptureError(
+            f"{folder}: {_rel(lp, folder)} ({raw_l.shape[1]}×{raw_l.shape[0]}, {raw_l.dtype}) "
+            f"and {_rel(rp, folder)} ({raw_r.shape[1]}×{raw_r.shape[0]}, {raw_r.dtype}) differ"
+        )
+    top = float(np.iinfo(raw_l.dtype).max)
+    bits = 8 if raw_l.dtype == np.uint8 else 16
+    if saturation is not None and saturation > top:
+        raise CaptureError(
+            f"{sat_where} = {saturation:g} exceeds the {bits}-bit images' maximum {top:g}"
+        )
+    level = top if saturation is None else saturation
+    warn = saturation is None
+    gl = _to_gray(lp, raw_l, channel, level, warn)
+    gr = _to_gray(rp, raw_r, channel, level, warn)
+    size = (gl.shape[1], gl.shape[0])
+    if rig.image_size is None:
+        rig = StereoRig(rig.left, rig.right, size)
+    elif rig.image_size != size:
+        raise CaptureError(
+            f"{size_path}: key `image_size` {list(rig.image_size)} disagrees with "
+            f"{_rel(lp, folder)} and {_rel(rp, folder)}, which are {size[0]}×{size[1]} (w×h)"
+        )
+    _check_hints(cj, spec.hints, size)
     return Capture(
         folder=folder,
         rig=rig,
-        left=left.astype(np.float64),
-        right=right.astype(np.float64),
-        bit_depth=8 if left.dtype == np.uint8 else 16,
-        radius_mm=radius,
-        polarity=polarity,
-        moments=moments,
-        hints=hints,
+        left=gl,
+        right=gr,
+        bit_depth=bits,
+        saturation=level,
+        image_paths=(lp, rp),
+        calibration_paths=calib_paths,
+        channel=channel,
+        radius_mm=spec.radius_mm,
+        polarity=spec.polarity,
+        moments=spec.moments,
+        hints=spec.hints,
     )
 
 
@@ -419,10 +799,12 @@ def write_capture(
 ) -> Path:
     """Write a capture folder that `load_capture` reads back (used by synth).
 
-    `left` and `right` are (H, W) uint8 or uint16 arrays, written as 8- or 16-bit PNGs as
-    their dtype says (quantise before calling: a float image is refused rather than
-    guessed at). `capture_json` is validated against the contract before anything is
-    written. A rig without image_size gets the images' size. Returns the folder.
+    The default layout: calibration.yaml, left.png, right.png and capture.json. `left` and
+    `right` are (H, W) uint8 or uint16 arrays, written as 8- or 16-bit PNGs as their dtype
+    says (quantise before calling: a float image is refused rather than guessed at).
+    `capture_json` is validated against the contract before anything is written (it may not
+    name other files than these). A rig without image_size gets the images' size. Returns
+    the folder.
     """
     folder = Path(folder)
     left, right = np.asarray(left), np.asarray(right)
@@ -440,7 +822,20 @@ def write_capture(
         rig = StereoRig(rig.left, rig.right, size)
     elif tuple(rig.image_size) != size:
         raise ValueError(f"`rig.image_size` {rig.image_size} disagrees with the images' {size}")
-    _parse_capture_json(folder / "capture.json", capture_json, size)
+    spec = _parse_capture_json(folder / "capture.json", capture_json)
+    _check_hints(folder / "capture.json", spec.hints, size)
+    named = {"left": spec.left, "right": spec.right, "calibration": spec.calibration}
+    for key, name in named.items():
+        if name not in (None, _DEFAULT_FILES[key], (_DEFAULT_FILES[key],)):
+            raise ValueError(
+                f"`capture_json` names {key} {name!r}, but write_capture writes "
+                f"{_DEFAULT_FILES[key]}"
+            )
+    top = float(np.iinfo(left.dtype).max)
+    if spec.saturation is not None and spec.saturation > top:
+        raise ValueError(
+            f"`capture_json`'s saturation {spec.saturation:g} exceeds the images' maximum {top:g}"
+        )
     folder.mkdir(parents=True, exist_ok=True)
     save_calibration(folder / "calibration.yaml", rig)
     for name, img in (("left", left), ("right", right)):
