@@ -227,7 +227,14 @@ def _run_fit(args) -> int:
     out = check_output_path(args.out or (args.capture / "result.json"), "--out")
     csv_out = None if args.csv is None else check_output_path(args.csv, "--csv")
     plot_out = None if args.plot is None else check_output_path(args.plot, "--plot")
-    capture = load_capture(args.capture)
+    capture = load_capture(
+        args.capture,
+        left=args.left,
+        right=args.right,
+        calibration=args.calibration,
+        channel=args.channel,
+        saturation=args.saturation,
+    )
     settings = _settings(args)
     fitted, skipped = _fit(capture, settings, args, out)
     if not fitted:
@@ -409,6 +416,32 @@ def build_parser() -> argparse.ArgumentParser:
     )
     fit.add_argument(
         "--csv", type=Path, default=None, help="also write the paths as a CSV table (see export)"
+    )
+    fit.add_argument(
+        "--left", type=Path, default=None, help="the left image (default: capture.json's, left.png)"
+    )
+    fit.add_argument(
+        "--right", type=Path, default=None, help="the right image (default: capture.json's)"
+    )
+    fit.add_argument(
+        "--calibration",
+        type=Path,
+        nargs="+",
+        default=None,
+        help="calibration file(s), read together (default: capture.json's, calibration.yaml)",
+    )
+    fit.add_argument(
+        "--channel",
+        choices=("gray", "red", "green", "blue"),
+        default=None,
+        help="the channel of colour images (gray: luminance; default: capture.json's)",
+    )
+    fit.add_argument(
+        "--saturation",
+        type=_positive_float,
+        default=None,
+        help="level (file units) at and above which pixels are masked (default: capture.json's, "
+        "else the file's maximum, 255 or 65535)",
     )
     _add_fit_options(fit)
     fit.set_defaults(func=_run_fit)

@@ -259,3 +259,83 @@ def test_a_second_process_loads_its_compilations_from_the_cache(tmp_path):
     assert (tmp_path / "a" / "left.png").read_bytes() == (tmp_path / "b" / "left.png").read_bytes()
     assert os.environ["JAXBLUR_CACHE_DIR"] == ""
     assert enable_compile_cache() is None
+
+
+# ---------------------------------------------------------------------------- a rig's own files
+def _paths(result_json) -> np.ndarray:
+    res = json.loads(result_json.read_text())
+    return np.array([[m["D_mm"] for m in t["moments"]] for t in res["targets"]])
+
+
+def _rig_layout(folder, out, scale: float = 1.0, depth=np.uint8, capture_extra=None) -> None:
+    """The capture of `folder` in the layout of a stereo rig and OpenCV's stereo_calib
+    sample: colour TIFFs (the gray levels, times `scale` and clipped to 4095 when scaled, in
+    the red channel, other data in green and blue) under cam0/ and cam1/, intrinsics.yml
+    (M1 D1 M2 D2) and extrinsics.yml (R T R1 R2 P1 P2 Q), no image_size."""
+    rig = load_calibration(folder / "calibration.yaml")
+    R, T = rig.relative_pose()
+    for sub in ("cam0", "cam1"):
+        (out / sub).mkdir(parents=True)
+    top = 4095 if scale != 1.0 else np.iinfo(depth).max
+    for side, sub in (("left", "cam0"), ("right", "cam1")):
+        gray = cv2.imread(str(folder / f"{side}.png"), cv2.IMREAD_UNCHANGED).astype(float)
+        red = np.clip(np.rint(gray * scale), 0, top).astype(depth)
+        bgr = np.stack([np.full_like(red, 7), red // 2, red], axis=-1)  # OpenCV's order
+        assert cv2.imwrite(str(out / sub / "frame_000123.tiff"), bgr)
+    fs = cv2.FileStorage(str(out / "intrinsics.yml"), cv2.FILE_STORAGE_WRITE)
+    for name, cam in (("1", rig.left), ("2", rig.right)):
+        fs.write(f"M{name}", np.asarray(cam.K, float))
+        fs.write(f"D{name}", np.asarray(cam.dist, float).reshape(1, -1))
+    fs.release()
+    fs = cv2.FileStorage(str(out / "extrinsics.yml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("R", R)
+    fs.write("T", T.reshape(3, 1))
+    for extra in ("R1", "R2", "P1", "P2", "Q"):
+        fs.write(extra, np.eye(3 if extra[0] == "R" else 4)[: 3 if extra[0] == "P" else None])
+    fs.release()
+    cj = json.loads((folder / "capture.json").read_text())
+    cj.update(
+        images={"left": "cam0/frame_000123.tiff", "right": "cam1/frame_000123.tiff"},
+        calibration=["intrinsics.yml", "extrinsics.yml"],
+        channel="red",
+        **(capture_extra or {}),
+    )
+    (out / "capture.json").write_text(json.dumps(cj))
+
+
+def test_a_rigs_own_files_fit_as_the_canonical_layout(folder, tmp_path):
+    """Colour TIFFs under cam0/ and cam1/ read through their red channel, OpenCV's
+    intrinsics.yml + extrinsics.yml read together without image_size: the same paths as
+    the canonical layout of the same capture (the same pixels and calibration)."""
+    rig = tmp_path / "rig"
+    _rig_layout(folder, rig)
+    ref = tmp_path / "ref.json"
+    assert cli.main(["fit", str(folder), "--out", str(ref), "--quiet"]) == 0
+    out = tmp_path / "rig.json"
+    assert cli.main(["fit", str(rig), "--out", str(out), "--quiet"]) == 0
+    np.testing.assert_allclose(_paths(out), _paths(ref), rtol=0, atol=1e-6)
+
+
+def test_a_12_bit_camera_in_16_bit_files_is_masked_at_its_saturation(folder, tmp_path):
+    """The capture's gray levels × 24 in 16-bit files, clipped at 4095 as a 12-bit sensor
+    clips (the dots' cores saturate). With `"saturation": 4095` the clipped pixels are
+    masked and the dots fitted near the truth; without it, a warning names the clip."""
+    truth = json.loads((folder / "truth.json").read_text())
+    true_paths = [np.array([m["D_mm"] for m in t["moments"]]) for t in truth["targets"]]
+    rig = tmp_path / "rig12"
+    _rig_layout(folder, rig, scale=24.0, depth=np.uint16, capture_extra={"saturation": 4095})
+    out = tmp_path / "r12.json"
+    assert cli.main(["fit", str(rig), "--out", str(out), "--quiet"]) == 0
+    res = json.loads(out.read_text())
+    for tg, D in zip(res["targets"], _paths(out), strict=True):
+        assert "saturated" in tg["flags"]
+        err = min(float(np.mean(np.linalg.norm(D - Dt, axis=1))) for Dt in true_paths)
+        err = min(err, *(float(np.mean(np.linalg.norm(D[::-1] - Dt, axis=1))) for Dt in true_paths))
+        assert err <= 0.05 and err <= 3.0 * tg["crlb_mm"], (err, tg["crlb_mm"])
+    cj = json.loads((rig / "capture.json").read_text())
+    del cj["saturation"]
+    (rig / "capture.json").write_text(json.dumps(cj))
+    with pytest.warns(UserWarning, match="4095"):
+        from jaxblur.io import load_capture
+
+        load_capture(rig)
