@@ -401,6 +401,8 @@ class Capture:
     polarity: str
     moments: int
     hints: list[tuple[tuple[float, float], tuple[float, float]]] | None
+    # Each hint's "id" (its index where it gives none); None without hints.
+    hint_ids: list[str | int | float] | None = None
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -508,6 +510,7 @@ class _CaptureJson:
     polarity: str
     moments: int
     hints: list[tuple[tuple[float, float], tuple[float, float]]] | None
+    hint_ids: list[str | int | float] | None
     left: str | None
     right: str | None
     calibration: tuple[str, ...] | None
@@ -557,13 +560,24 @@ def _parse_capture_json(path: Path, data: Any) -> _CaptureJson:
     moments = data.get("moments", 16)
     if not isinstance(moments, int) or isinstance(moments, bool) or moments < 1:
         raise CaptureError(f"{path}: key `moments` must be a positive integer, got {moments!r}")
-    hints = None
+    hints = hint_ids = None
     if data.get("targets") is not None:
         targets = data["targets"]
         if not isinstance(targets, list):
             raise CaptureError(f"{path}: key `targets` must be a list, got {_found(targets)}")
-        hints = []
+        hints, hint_ids = [], []
         for i, t in enumerate(targets):
+            hid = t.get("id", i) if isinstance(t, dict) else i
+            if not (isinstance(hid, str) or _is_number(hid)):
+                raise CaptureError(
+                    f"{path}: key `targets[{i}].id` must be a string or a number, got {hid!r}"
+                )
+            if hid in hint_ids:
+                raise CaptureError(
+                    f"{path}: key `targets[{i}].id` = {hid!r} is the id of "
+                    f"`targets[{hint_ids.index(hid)}]` too; ids must be unique"
+                )
+            hint_ids.append(hid)
             pair = []
             for side in ("left_px", "right_px"):
                 uv = t.get(side) if isinstance(t, dict) else None
@@ -611,6 +625,7 @@ def _parse_capture_json(path: Path, data: Any) -> _CaptureJson:
         polarity=polarity,
         moments=moments,
         hints=hints,
+        hint_ids=hint_ids,
         left=left,
         right=right,
         calibration=calibration,
@@ -732,6 +747,7 @@ def load_capture(
         polarity=spec.polarity,
         moments=spec.moments,
         hints=spec.hints,
+        hint_ids=spec.hint_ids,
     )
 
 

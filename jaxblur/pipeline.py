@@ -102,7 +102,9 @@ def _fit_pass(
         jax.block_until_ready(res)
         dt = (time.perf_counter() - t0) / len(ks)
         for k, r in zip(ks, res, strict=True):
-            f = FittedTarget(k, prep.targets[k], prep.boxes[k], r, dt, model_name(cfg, r), gain)
+            f = FittedTarget(
+                prep.ids[k], prep.targets[k], prep.boxes[k], r, dt, model_name(cfg, r), gain
+            )
             fitted.append(f)
             on_dot(DotEvent("fitted", len(fitted), n, f))
     return fitted
@@ -113,10 +115,11 @@ def _pooled_gain(prep: PreparedCapture, fitted: list[FittedTarget]) -> tuple[flo
     (gain, its standard error, the extra variance it gives the brightest dot pixels in
     units of σ²); (0, inf, 0) without a converged dot (a fit that went astray leaves
     residuals that say nothing of the noise)."""
-    fitted = [f for f in fitted if bool(f.result.converged)]
-    if not fitted:
+    pairs = [(p, f) for p, f in zip(prep.problems, fitted, strict=True) if f.result.converged]
+    if not pairs:
         return 0.0, float("inf"), 0.0
-    est = [shot_gain(prep.problems[f.id], f.result) for f in fitted]
+    est = [shot_gain(p, f.result) for p, f in pairs]
+    fitted = [f for _, f in pairs]
     w = np.array([1.0 / max(se, 1e-300) ** 2 for _, se in est])
     g = float(np.sum(w * np.array([g for g, _ in est])) / np.sum(w))
     contrast = max(float(np.max(np.abs(np.asarray(f.result.photometry)[:, 1]))) for f in fitted)
@@ -186,10 +189,13 @@ def fit_capture(
             )
             logger.info(note)
             on_dot(DotEvent("refit", 0, len(fitted), note=note))
-            first = {f.id: f.seconds for f in fitted}
+            first = [f.seconds for f in fitted]
             prep = prep.rebuilt(gain=g)
             fitted = _fit_pass(prep, settings, on_dot)
-            fitted = [dataclasses.replace(f, seconds=f.seconds + first[f.id]) for f in fitted]
+            fitted = [
+                dataclasses.replace(f, seconds=f.seconds + s)
+                for f, s in zip(fitted, first, strict=True)
+            ]
     v = _pooled_psf(fitted) if settings.fit.psf != "none" else 0.0
     if v > settings.psf_search_var:
         note = (

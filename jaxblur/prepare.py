@@ -325,6 +325,7 @@ class PreparedCapture:
     capture: Capture
     config: FitConfig
     targets: list[Target]
+    ids: list  # each dot's id in the results (a hint's "id", or the detection order)
     boxes: list[tuple[Box, Box]]
     inits: list[tuple[np.ndarray, np.ndarray]]
     skipped: list[dict]
@@ -391,17 +392,28 @@ def prepare_capture(
         saturation=capture.saturation,
         names=(str(capture.image_paths[0]), str(capture.image_paths[1])),
     )
-    skipped = [
-        {"reason": s.reason, "hint": None if s.hint is None else np.asarray(s.hint).tolist()}
-        for s in search.skipped
-    ]
+
+    def dot_id(tg: Target):
+        # A hint's id where capture.json names one; else the detection order (`Target.id`).
+        return tg.id if tg.hint is None or capture.hint_ids is None else capture.hint_ids[tg.hint]
+
+    skipped = []
+    for sk in search.skipped:
+        entry = {"reason": sk.reason, "hint": None if sk.hint is None else int(sk.hint)}
+        if sk.hint is not None and capture.hint_ids is not None:
+            entry["id"] = capture.hint_ids[sk.hint]
+        skipped.append(entry)
     inside = []
     for tg in search.targets:
         if "touches_border" in tg.flags:
             where = np.round(tg.left.centroid, 1).tolist()
             warnings.warn(f"target at left {where} touches the image border: skipped", stacklevel=2)
             skipped.append(
-                {"reason": "touches_border", "left_px": np.asarray(tg.left.centroid).tolist()}
+                {
+                    "id": dot_id(tg),
+                    "reason": "touches_border",
+                    "left_px": np.asarray(tg.left.centroid).tolist(),
+                }
             )
         else:
             inside.append(tg)
@@ -412,10 +424,17 @@ def prepare_capture(
             inits.append(initial_path(capture.rig, tg.left, tg.right, n))
         except DetectionError as err:
             warnings.warn(f"target at left {where}: no initial path ({err}): skipped", stacklevel=2)
-            skipped.append({"reason": "no_initial_path", "left_px": where, "detail": str(err)})
+            skipped.append(
+                {
+                    "id": dot_id(tg),
+                    "reason": "no_initial_path",
+                    "left_px": where,
+                    "detail": str(err),
+                }
+            )
             continue
         usable.append(tg)
-    prep = PreparedCapture(capture, config, usable, [], inits, skipped)
+    prep = PreparedCapture(capture, config, usable, [dot_id(t) for t in usable], [], inits, skipped)
     if not usable:
         return prep
     # One crop size and one set of static sizes for all dots: one compilation per capture.

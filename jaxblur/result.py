@@ -68,11 +68,13 @@ CSV_COLUMNS = (
 class FittedTarget:
     """One dot's detection, crop boxes and fit.
 
-    id: the dot's index in its capture's fitted dots; boxes: each camera's crop (u0, v0,
+    id: the dot's id: its hint's "id" in capture.json, or (without hints) its place in
+    the detection order, by decreasing brightness of its left blob, counted before any
+    dot is skipped (so it does not change when another dot is); boxes: each camera's crop (u0, v0,
     width, height); seconds: the wall time of its fits; model: the path model kept
     (`model_name`); gain: the shot-noise gain its pixels were weighted with, if any."""
 
-    id: int
+    id: int | str | float
     target: Target
     boxes: tuple[Box, Box]
     result: FitResult

@@ -436,3 +436,32 @@ def test_loop_starts_sweep_the_paths_ellipse():
         hops = set(np.diff(dist.argmin(axis=1)) % 16)
         assert hops in ({1}, {15}), hops
     assert not np.allclose(starts[0], starts[1])
+
+
+def test_ids_are_stable_and_a_hints_id_names_its_dot(run, hard, tmp_path):
+    """Without hints a dot's id is its place in the detection order, counted before any dot
+    is skipped: the skipped border dot keeps its own, and the fitted dots' and the skipped
+    one's ids are the three dots' 0, 1, 2. A hint's "id" (any string or number) is its
+    dot's id."""
+    _, _, fitted, skipped = hard
+    assert sorted([f.id for f in fitted] + [s["id"] for s in skipped]) == [0, 1, 2]
+    folder, _, capture, fitted, _, _ = run
+    copy = tmp_path / "hinted"
+    shutil.copytree(folder, copy)
+    cj = json.loads((copy / "capture.json").read_text())
+    names = ["A3", 7]
+    cj["targets"] = [
+        {
+            "id": name,
+            "left_px": f.target.left.centroid.tolist(),
+            "right_px": f.target.right.centroid.tolist(),
+        }
+        for name, f in zip(names, fitted, strict=True)
+    ]
+    (copy / "capture.json").write_text(json.dumps(cj))
+    prep = prepare_capture(load_capture(copy))
+    assert prep.ids == names
+    cj["targets"][1]["id"] = "A3"
+    (copy / "capture.json").write_text(json.dumps(cj))
+    with pytest.raises(ValueError, match=r"targets\[1\]\.id"):
+        load_capture(copy)
