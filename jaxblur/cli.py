@@ -21,9 +21,9 @@ from .search import STARTS
 # Exit status of every subcommand (argparse itself exits 2 on a usage error).
 EXIT_OK, EXIT_NOT_ALL_GOOD, EXIT_USAGE, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3, 4
 EXIT_CODES = (
-    "Exit status: 0 every dot fitted and converged; 1 results written, but some dot did not "
-    "converge; 2 usage error; 3 bad input (the file or key is named); 4 internal error (one "
-    "line; the traceback with --debug)."
+    "Exit status: 0 every dot fitted and judged good; 1 results written, but some dot is "
+    "suspect or failed (its warnings say why); 2 usage error; 3 bad input (the file or key "
+    "is named); 4 internal error (one line; the traceback with --debug)."
 )
 logger = logging.getLogger("jaxblur")
 
@@ -242,7 +242,11 @@ def _run_fit(args) -> int:
     result = result_dict(capture, fitted, skipped, settings)
     write_result(out, result)
     ok = sum(bool(f.result.converged) for f in fitted)
-    print(f"wrote {out}: {len(fitted)} dots fitted ({ok} converged), {len(skipped)} skipped")
+    good = sum(f.quality == "good" for f in fitted)
+    print(
+        f"wrote {out}: {len(fitted)} dots fitted ({ok} converged, {good} good), "
+        f"{len(skipped)} skipped"
+    )
     if csv_out is not None:
         write_csv(csv_out, CSV_COLUMNS, csv_rows(result))
         print(f"wrote {csv_out}")
@@ -254,11 +258,11 @@ def _run_fit(args) -> int:
 
         plot_fit(capture, fitted, plot_out)
         print(f"wrote {plot_out}")
-    if ok < len(fitted):
-        bad = [f.id for f in fitted if not bool(f.result.converged)]
-        logger.warning("dots %s did not converge (converged=false in %s)", bad, out)
-        return EXIT_NOT_ALL_GOOD
-    return EXIT_OK
+    for f in fitted:
+        if f.quality != "good":
+            codes = ", ".join(w["code"] for w in f.warnings)
+            logger.warning("dot %s is %s (%s): see its warnings in %s", f.id, f.quality, codes, out)
+    return EXIT_OK if good == len(fitted) else EXIT_NOT_ALL_GOOD
 
 
 # ----------------------------------------------------------------------------- export

@@ -1,6 +1,7 @@
-"""What a fit's residuals say beyond χ²: signal-dependent noise and an unexplained streak.
+"""What a fit says beyond χ²: signal-dependent noise, an unexplained streak, masked pixels
+on the streak, and how obliquely each camera sees the dot.
 
-Both compare the observed crops with the model image of a fit (`FitResult`: its
+The first three compare the observed crops with the model image of a fit (`FitResult`: its
 sub-sample path and photometry, whatever path model it kept) on a problem's crops.
 """
 
@@ -9,10 +10,12 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from .camera import StereoRig
 from .fit import FitProblem, FitResult, coverage
 from .render import PSF_RADIUS, Photometry
+from .rotation import euler_to_matrix
 
-__all__ = ["model_images", "shot_gain", "streak_misfit"]
+__all__ = ["model_images", "shot_gain", "streak_misfit", "masked_share", "view_angles_deg"]
 
 
 def model_images(problem: FitProblem, result: FitResult):
@@ -85,3 +88,33 @@ def streak_misfit(problem: FitProblem, result: FitResult) -> float:
         chi2 += float(np.sum(((np.asarray(problem.observed[c])[near] - m[near]) * w) ** 2))
         n += int(near.sum())
     return chi2 / n if n else float("nan")
+
+
+def masked_share(problem: FitProblem, result: FitResult) -> float:
+    """The share of the dot's streak pixels (where the fit's model image differs from its
+    background by more than 2 % of the contrast, both crops) that carry no weight: clipped
+    at the sensor's range, or outside the camera's valid rays. 0 where none is."""
+    masked, total = 0, 0
+    for c in range(2):
+        cov = coverage(problem.crops[c], problem.target, result.r_sub, result.D_sub)
+        m = np.asarray(Photometry(*result.photometry[c]).apply(cov, PSF_RADIUS))
+        b, a = (float(x) for x in result.photometry[c, :2])
+        dot = np.abs(m - b) > 0.02 * abs(a)
+        masked += int(np.sum(dot & (np.asarray(problem.weight[c]) <= 0)))
+        total += int(dot.sum())
+    return masked / total if total else 0.0
+
+
+def view_angles_deg(rig: StereoRig, result: FitResult) -> tuple[float, float]:
+    """The angle (degrees) between the dot's normal and each camera's line of sight to it,
+    at mid-exposure: 0 for a dot facing the camera, 90 for one seen edge-on."""
+    r = np.asarray(result.r)
+    D = np.asarray(result.D)
+    k = len(r) // 2
+    normal = np.asarray(euler_to_matrix(r[k]))[:, 2]
+    out = []
+    for cam in rig.cameras:
+        sight = D[k] - np.asarray(cam.center, float)
+        cos = abs(float(normal @ sight)) / float(np.linalg.norm(sight))
+        out.append(float(np.degrees(np.arccos(min(cos, 1.0)))))
+    return out[0], out[1]

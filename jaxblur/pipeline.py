@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import jax
 import numpy as np
 
-from .diagnostics import shot_gain
+from .diagnostics import masked_share, shot_gain, streak_misfit, view_angles_deg
 from .fit import FitConfig
 from .io import Capture
 from .prepare import PreparedCapture, prepare_capture
@@ -57,6 +57,13 @@ class Settings:
     psf_search_var: float = 0.1
     # A kept fit whose residual RMS exceeds this multiple of the noise σ warns (misfit).
     misfit_rms: float = 1.1
+    # A kept fit whose χ² per streak pixel exceeds this is suspect (streak_misfit).
+    streak_misfit: float = 1.3
+    # A dot whose normal is further than this (degrees) from a camera's line of sight is
+    # suspect (near_edge_on): near edge-on the model over-covers the sliver the dot becomes.
+    edge_on_deg: float = 75.0
+    # A dot with more than this share of its streak's pixels masked (clipped) is suspect.
+    masked_share: float = 0.5
 
     def __post_init__(self):
         g = self.gain
@@ -134,24 +141,77 @@ def _pooled_psf(fitted: list[FittedTarget]) -> float:
     return float(np.median(v)) if v else 0.0
 
 
-def _warn(fitted: list[FittedTarget], settings: Settings) -> None:
-    for f in fitted:
-        r = f.result
-        rms, sigma = float(r.residual_rms), float(r.noise_sigma)
-        if not bool(r.converged):
+def _verdict(
+    prep: PreparedCapture, f: FittedTarget, problem, settings: Settings
+) -> tuple[str, list[dict]]:
+    """A fitted dot's quality ("good", "suspect" or "failed") and its warnings, each a
+    machine-readable code with a sentence (docs/formats.md lists them)."""
+    r = f.result
+    rms, sigma = float(r.residual_rms), float(r.noise_sigma)
+    out = []
+
+    def warn(code: str, message: str) -> None:
+        out.append({"code": code, "message": message})
+
+    if not bool(r.converged):
+        warn("not_converged", f"the fit did not converge in {int(r.steps)} steps")
+    if not np.isfinite(float(r.crlb_mm)):
+        warn("no_bound", "the Fisher information gives no finite bound")
+    failed = bool(out)
+    if rms > settings.misfit_rms * sigma:
+        warn(
+            "misfit",
+            f"residual RMS {rms:.2f} is {rms / sigma:.2f}× the background noise σ {sigma:.2f}: "
+            "the model does not explain the crops to the noise; D_sd_mm and crlb_mm are "
+            "optimistic",
+        )
+    streak = streak_misfit(problem, r)
+    if streak > settings.streak_misfit:
+        warn(
+            "streak_misfit",
+            f"χ² per pixel on the streak is {streak:.2f}: the fitted path leaves the streak "
+            "unexplained (another basin, or a model that does not fit this motion)",
+        )
+    angle = max(view_angles_deg(prep.capture.rig, r))
+    if angle > settings.edge_on_deg:
+        warn(
+            "near_edge_on",
+            f"the dot's normal is {angle:.0f}° from a camera's line of sight (> "
+            f"{settings.edge_on_deg:g}°): near edge-on the model over-covers the dot",
+        )
+    share = masked_share(problem, r)
+    if share > 0.0:
+        warn(
+            "saturated",
+            f"{100 * share:.0f} % of the streak's pixels are masked (clipped at the sensor's "
+            "range): they carry no information",
+        )
+    suspect = any(w["code"] in ("misfit", "streak_misfit", "near_edge_on") for w in out) or (
+        share > settings.masked_share
+    )
+    return ("failed" if failed else "suspect" if suspect else "good"), out
+
+
+def _judge(prep: PreparedCapture, fitted: list[FittedTarget], settings: Settings):
+    """Each dot with its verdict; the fits that did not converge or do not explain their
+    crops also warn (Python warnings)."""
+    judged = []
+    for f, problem in zip(fitted, prep.problems, strict=True):
+        quality, notes = _verdict(prep, f, problem, settings)
+        judged.append(dataclasses.replace(f, quality=quality, warnings=notes))
+        codes = {w["code"]: w["message"] for w in notes}
+        if "not_converged" in codes:
             warnings.warn(
-                f"target {f.id}: the fit did not converge in {int(r.steps)} steps; "
-                "written with converged=false",
+                f"target {f.id}: {codes['not_converged']}; written with converged=false",
                 stacklevel=3,
             )
-        elif rms > settings.misfit_rms * sigma:
+        elif "misfit" in codes:
             warnings.warn(
-                f"target {f.id}: residual RMS {rms:.2f} is {rms / sigma:.2f}× the background "
-                f"noise σ {sigma:.2f}: the model does not explain the crops to the noise "
-                "(signal-dependent noise, a wrong radius or calibration, another object in "
-                "the crop); its D_sd is then optimistic",
+                f"target {f.id}: {codes['misfit']} (signal-dependent noise, a wrong radius or "
+                "calibration, another object in the crop)",
                 stacklevel=3,
             )
+    return judged
 
 
 def fit_capture(
@@ -169,8 +229,12 @@ def fit_capture(
     (`Settings.auto_gain_z`, `auto_gain_var`), fit again with it (each dot's `seconds`
     then count both fits); a number weights every pass with that gain. Where the dots
     come out blurred by the optics (`Settings.psf_search_var`), the capture is fitted
-    again with the PSF free throughout and each dot keeps the fit with the lower AIC. A
-    fit that did not converge, or whose residuals exceed the noise (`misfit_rms`), warns.
+    again with the PSF free throughout and each dot keeps the fit with the lower AIC. Each
+    dot's `quality` and `warnings` say whether to trust it: "failed" (not converged, or no
+    finite bound), "suspect" (residuals above the noise, `misfit_rms`; an unexplained
+    streak, `streak_misfit`; seen nearer edge-on than `edge_on_deg`; more than
+    `masked_share` of the streak masked) or "good". A fit that did not converge, or whose
+    residuals exceed the noise, also warns.
     `on_dot(DotEvent)` hears of each dot as it finishes.
     """
     settings = Settings() if settings is None else settings
@@ -211,5 +275,4 @@ def fit_capture(
             )
             for a, b in zip(fitted, again, strict=True)
         ]
-    _warn(fitted, settings)
-    return fitted, prep.skipped
+    return _judge(prep, fitted, settings), prep.skipped

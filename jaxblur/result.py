@@ -60,7 +60,7 @@ CSV_COLUMNS = (
     "rx_rad",
     "ry_rad",
     "rz_rad",
-    "converged",
+    "quality",
 )
 
 
@@ -81,6 +81,10 @@ class FittedTarget:
     seconds: float
     model: str = ""
     gain: float | None = None
+    # The verdict of `pipeline.fit_capture`: "good", "suspect" or "failed", and its
+    # warnings ({"code", "message"}); "unjudged" for a fit that was not judged.
+    quality: str = "unjudged"
+    warnings: list[dict] = dataclasses.field(default_factory=list)
 
 
 def model_name(config: FitConfig, result: FitResult) -> str:
@@ -114,6 +118,8 @@ def target_dict(f: FittedTarget) -> dict:
         "id": f.id,
         "left_px": np.asarray(f.target.left.centroid).tolist(),
         "right_px": np.asarray(f.target.right.centroid).tolist(),
+        "quality": f.quality,
+        "warnings": list(f.warnings),
         "converged": bool(res.converged),
         "path_model": f.model,
         "steps": int(res.steps),
@@ -192,6 +198,6 @@ def csv_rows(result: dict) -> list[dict]:
             row.update(zip(("x_mm", "y_mm", "z_mm"), m["D_mm"], strict=True))
             row.update(zip(("sd_x_mm", "sd_y_mm", "sd_z_mm"), sd, strict=True))
             row.update(zip(("rx_rad", "ry_rad", "rz_rad"), m["r_rad"], strict=True))
-            row["converged"] = tg["converged"]
+            row["quality"] = tg.get("quality", "unjudged")
             rows.append(row)
     return rows

@@ -43,7 +43,7 @@ def test_synth_then_fit_writes_the_result(folder, tmp_path, capsys):
     assert cli.main(argv) == 0
     printed = capsys.readouterr()
     assert printed.out.strip().splitlines() == [
-        f"wrote {out}: 2 dots fitted (2 converged), 0 skipped",
+        f"wrote {out}: 2 dots fitted (2 converged, 2 good), 0 skipped",
         f"wrote {table}",
     ]
     res = json.loads(out.read_text())
@@ -121,7 +121,7 @@ def test_fit_that_does_not_converge_is_not_passed_off(folder, tmp_path, capsys):
         )
     assert rc == 1
     assert len([w for w in record if "did not converge" in str(w.message)]) == 2
-    assert "(0 converged)" in capsys.readouterr().out
+    assert "(0 converged, 0 good)" in capsys.readouterr().out
     res = json.loads(out.read_text())
     assert [t["converged"] for t in res["targets"]] == [False, False]
 
@@ -319,16 +319,22 @@ def test_a_rigs_own_files_fit_as_the_canonical_layout(folder, tmp_path):
 def test_a_12_bit_camera_in_16_bit_files_is_masked_at_its_saturation(folder, tmp_path):
     """The capture's gray levels × 24 in 16-bit files, clipped at 4095 as a 12-bit sensor
     clips (the dots' cores saturate). With `"saturation": 4095` the clipped pixels are
-    masked and the dots fitted near the truth; without it, a warning names the clip."""
+    masked, the dots fitted near the truth and warned about as saturated; without it, a
+    warning names the clip."""
     truth = json.loads((folder / "truth.json").read_text())
     true_paths = [np.array([m["D_mm"] for m in t["moments"]]) for t in truth["targets"]]
     rig = tmp_path / "rig12"
     _rig_layout(folder, rig, scale=24.0, depth=np.uint16, capture_extra={"saturation": 4095})
     out = tmp_path / "r12.json"
-    assert cli.main(["fit", str(rig), "--out", str(out), "--quiet"]) == 0
+    rc = cli.main(["fit", str(rig), "--out", str(out), "--quiet"])
     res = json.loads(out.read_text())
+    # A dot with most of its streak clipped is "suspect" for that alone (exit 1), and
+    # fitted all the same.
+    assert rc == (0 if all(t["quality"] == "good" for t in res["targets"]) else 1)
     for tg, D in zip(res["targets"], _paths(out), strict=True):
         assert "saturated" in tg["flags"]
+        assert {w["code"] for w in tg["warnings"]} <= {"saturated"}, tg["warnings"]
+        assert "saturated" in {w["code"] for w in tg["warnings"]}
         err = min(float(np.mean(np.linalg.norm(D - Dt, axis=1))) for Dt in true_paths)
         err = min(err, *(float(np.mean(np.linalg.norm(D[::-1] - Dt, axis=1))) for Dt in true_paths))
         assert err <= 0.05 and err <= 3.0 * tg["crlb_mm"], (err, tg["crlb_mm"])
@@ -339,3 +345,24 @@ def test_a_12_bit_camera_in_16_bit_files_is_masked_at_its_saturation(folder, tmp
         from jaxblur.io import load_capture
 
         load_capture(rig)
+
+
+def test_a_wrong_radius_is_suspect_and_exits_1(folder, tmp_path, capsys):
+    """capture.json says 6 mm for the 5 mm dots: the model cannot explain the crops, each
+    dot is "suspect" with a misfit warning, results are still written, and the exit status
+    is 1 with a line naming the dots."""
+    wrong = tmp_path / "wrong"
+    shutil.copytree(folder, wrong)
+    cj = json.loads((wrong / "capture.json").read_text())
+    cj["target"]["radius_mm"] = 6.0
+    (wrong / "capture.json").write_text(json.dumps(cj))
+    out = tmp_path / "wrong.json"
+    capsys.readouterr()
+    with pytest.warns(UserWarning, match="residual RMS"):
+        rc = cli.main(["fit", str(wrong), "--out", str(out), "--starts", "ends", "--quiet"])
+    assert rc == 1
+    res = json.loads(out.read_text())
+    for tg in res["targets"]:
+        assert tg["quality"] == "suspect", tg["warnings"]
+        assert "misfit" in {w["code"] for w in tg["warnings"]}
+    assert "is suspect (misfit" in capsys.readouterr().err

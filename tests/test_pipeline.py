@@ -82,6 +82,7 @@ def test_result_json_follows_the_contract(run):
         } <= set(tg)
         assert len(tg["left_px"]) == 2 and len(tg["right_px"]) == 2
         assert tg["converged"] is True
+        assert tg["quality"] == "good" and tg["warnings"] == [], tg["warnings"]
         assert isinstance(tg["steps"], int) and tg["steps"] > 0
         assert tg["path_model"] == "arc" or tg["path_model"] in {"poly2", "poly4", "poly6"}
         assert tg["noise_sigma"] > 0 and tg["residual_rms"] > 0
@@ -209,6 +210,7 @@ def test_saturated_dots_are_still_fitted(hard):
     truth, _, fitted, _ = hard
     truths = _true_paths(truth)
     for f in fitted:
+        assert "saturated" in {w["code"] for w in f.warnings}
         err = _nearest_error(np.asarray(f.result.D), truths)
         assert bool(f.result.converged)
         assert err <= CRLB_FACTOR * float(f.result.crlb_mm), (err, float(f.result.crlb_mm))
