@@ -16,6 +16,7 @@ import warnings
 from pathlib import Path
 
 from .fit import PATH_MODELS
+from .result import CSV_COLUMNS
 from .search import STARTS
 
 # Exit status of every subcommand (argparse itself exits 2 on a usage error).
@@ -85,7 +86,8 @@ class Progress:
     def __call__(self, event) -> None:
         el = time.perf_counter() - self.t0
         if event.stage == "compiling":
-            self._line(f"{self.label}: 0/{event.total}, compiling the fit ... {el:6.1f}s", False)
+            text = f"{self.label}: 0/{event.total} (the first dot's fit compiles) {el:6.1f}s"
+            self._line(text, False)
         elif event.stage == "refit":
             self.close()  # the note itself goes through the "jaxblur" logger
         else:
@@ -221,7 +223,7 @@ def _fit(capture, settings, args, out=None):
 
 def _run_fit(args) -> int:
     from .io import check_output_path, load_capture, write_csv, write_result
-    from .result import CSV_COLUMNS, csv_rows, result_dict
+    from .result import csv_rows, result_dict
 
     # Every output is checked before any fitting: a late failure must not lose the fit.
     out = check_output_path(args.out or (args.capture / "result.json"), "--out")
@@ -270,7 +272,7 @@ def _run_export(args) -> int:
     import json
 
     from .io import CaptureError, check_output_path, write_csv
-    from .result import CSV_COLUMNS, csv_rows
+    from .result import csv_rows
 
     out = check_output_path(args.csv, "--csv")
     try:
@@ -452,7 +454,7 @@ def build_parser() -> argparse.ArgumentParser:
     export = sub.add_parser(
         "export",
         help="a result.json as a CSV table, one row per dot and moment",
-        epilog="Columns: " + ", ".join(_csv_columns()) + ".",
+        epilog="Columns: " + ", ".join(CSV_COLUMNS) + ".",
     )
     export.add_argument("result", type=Path, help="a result.json written by jaxblur fit")
     export.add_argument("--csv", type=Path, required=True, help="the CSV file to write")
@@ -469,12 +471,6 @@ def build_parser() -> argparse.ArgumentParser:
     _add_fit_options(demo)
     demo.set_defaults(func=_run_demo)
     return p
-
-
-def _csv_columns() -> tuple[str, ...]:
-    from .result import CSV_COLUMNS
-
-    return CSV_COLUMNS
 
 
 def _one_line(message, category, filename, lineno, line=None) -> str:

@@ -58,7 +58,7 @@ class Settings:
     # A kept fit whose residual RMS exceeds this multiple of the noise σ warns (misfit).
     misfit_rms: float = 1.1
     # A kept fit whose χ² per streak pixel exceeds this is suspect (streak_misfit).
-    streak_misfit: float = 1.3
+    streak_chi2: float = 1.3
     # A dot whose normal is further than this (degrees) from a camera's line of sight is
     # suspect (near_edge_on): near edge-on the model over-covers the sliver the dot becomes.
     edge_on_deg: float = 75.0
@@ -166,7 +166,7 @@ def _verdict(
             "optimistic",
         )
     streak = streak_misfit(problem, r)
-    if streak > settings.streak_misfit:
+    if streak > settings.streak_chi2:
         warn(
             "streak_misfit",
             f"χ² per pixel on the streak is {streak:.2f}: the fitted path leaves the streak "
@@ -232,7 +232,7 @@ def fit_capture(
     again with the PSF free throughout and each dot keeps the fit with the lower AIC. Each
     dot's `quality` and `warnings` say whether to trust it: "failed" (not converged, or no
     finite bound), "suspect" (residuals above the noise, `misfit_rms`; an unexplained
-    streak, `streak_misfit`; seen nearer edge-on than `edge_on_deg`; more than
+    streak, `streak_chi2`; seen nearer edge-on than `edge_on_deg`; more than
     `masked_share` of the streak masked) or "good". A fit that did not converge, or whose
     residuals exceed the noise, also warns.
     `on_dot(DotEvent)` hears of each dot as it finishes.

@@ -61,7 +61,7 @@ def test_synth_then_fit_writes_the_result(folder, tmp_path, capsys):
     for p in (out, table):
         assert p.stat().st_mode & 0o777 == 0o666 & ~_umask(), oct(p.stat().st_mode)
     rows = table.read_text().splitlines()
-    assert rows[0].split(",") == list(cli._csv_columns())
+    assert rows[0].split(",") == list(cli.CSV_COLUMNS)
     assert len(rows) == 1 + 2 * 8
     again = tmp_path / "again.csv"
     assert cli.main(["export", str(out), "--csv", str(again)]) == 0
