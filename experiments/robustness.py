@@ -16,7 +16,9 @@ model holds). Each capture is `jaxblur.synth.synthesize` (high fidelity: 8×8 su
 The last printed line is one JSON object: {variant: {"mean_mm", "crlb_mm", "ratio" (mean
 error / mean bound), "worst_ratio", "rms_sigma" (mean residual RMS / σ), "converged",
 "dots", "gain" (the mean shot-noise gain the fits used, None if none), "psf_var_px2" (the
-mean of each dot's larger fitted PSF variance)}}. Shot noise
+mean of each dot's larger fitted PSF variance), "good", "suspect", "failed" (the dots of
+each verdict, `FittedTarget.quality`), "good_beyond_3x" (good dots more than 3× their own
+bound off: the verdict's failures)}}. Shot noise
 (variance growing with the signal, gain 0.05 gray levels per electron) three ways: "shot"
 as `jaxblur fit` runs by default (gain="auto": estimated from the residuals of a fit at the
 background's σ, then fitted again with it), "shot,none" at the background's σ alone
@@ -219,6 +221,8 @@ def run_variant(name: str, seeds: list[int], blur: float) -> list[dict]:
                 "gain": f.gain,
                 "model": f.model,
                 "psf_var_px2": float(np.max(np.asarray(r.photometry)[:, 2])),
+                "quality": f.quality,
+                "warnings": [w["code"] for w in f.warnings],
             }
             rows.append(row)
             print(
@@ -227,7 +231,7 @@ def run_variant(name: str, seeds: list[int], blur: float) -> list[dict]:
                 f"({row['error_mm'] / row['crlb_mm']:.2f}×), RMS {row['rms_sigma']:.2f} σ, "
                 f"{f.model}, PSF {row['psf_var_px2']:.3f} px², "
                 f"{'converged' if row['converged'] else 'NOT converged'}, "
-                f"{row['seconds']:.1f} s",
+                f"{row['quality']} {row['warnings'] or ''}, {row['seconds']:.1f} s",
                 file=sys.stderr,
                 flush=True,
             )
@@ -248,6 +252,14 @@ def summary(rows: list[dict]) -> dict:
         "dots": len(rows),
         "gain": None if gains[0] is None else float(np.mean(gains)),
         "psf_var_px2": float(np.mean([r["psf_var_px2"] for r in rows])),
+        "good": sum(r["quality"] == "good" for r in rows),
+        "suspect": sum(r["quality"] == "suspect" for r in rows),
+        "failed": sum(r["quality"] == "failed" for r in rows),
+        # A dot judged good although its error exceeds 3× its own bound: the defect the
+        # verdict exists to prevent.
+        "good_beyond_3x": sum(
+            r["quality"] == "good" and r["error_mm"] > 3.0 * r["crlb_mm"] for r in rows
+        ),
     }
 
 
@@ -266,13 +278,20 @@ def main(argv: list[str] | None = None) -> dict:
             out[name] = summary(rows)
     head = ("variant", "mean mm", "bound mm", "ratio", "worst", "RMS/σ", "conv")
     widths = (10, 8, 9, 6, 6, 6, 5)
-    print(" ".join(f"{h:>{w}}" for h, w in zip(head, widths, strict=True)), "PSF px²", "gain")
+    print(
+        " ".join(f"{h:>{w}}" for h, w in zip(head, widths, strict=True)),
+        "PSF px²",
+        "gain",
+        "good/suspect/failed",
+        "good>3×",
+    )
     for name, s in out.items():
         g = "-" if s["gain"] is None else f"{s['gain']:.4f}"
         print(
             f"{name:10} {s['mean_mm']:>8.4f} {s['crlb_mm']:>9.4f} {s['ratio']:>6.2f} "
             f"{s['worst_ratio']:>6.2f} {s['rms_sigma']:>6.2f} {s['converged']:>5} "
-            f"{s['psf_var_px2']:>7.3f} {g}"
+            f"{s['psf_var_px2']:>7.3f} {g} {s['good']}/{s['suspect']}/{s['failed']} "
+            f"{s['good_beyond_3x']}"
         )
     print(json.dumps(out))
     return out

@@ -91,6 +91,7 @@ def test_robustness_tumbling_dot_is_fitted_from_its_reversed_tilt():
     rob = _load("robustness")
     (row,) = rob.run_variant("tumble", [1], 10.0)
     assert row["converged"] and row["error_mm"] < 2.5 * row["crlb_mm"], row
+    assert row["quality"] == "good" and row["warnings"] == [], row
 
 
 @pytest.mark.parametrize("blur, seed", [(10.0, 2), (3.0, 3)])
@@ -105,3 +106,4 @@ def test_robustness_full_turn_is_fitted_from_a_loop_start(blur, seed):
     (row,) = rob.run_variant("fullturn", [seed], blur)
     assert row["converged"] and row["model"] == "arc", row
     assert row["error_mm"] < 2.0 * row["crlb_mm"], row
+    assert row["quality"] == "good" and row["warnings"] == [], row
