@@ -337,7 +337,7 @@ def test_cli(tmp_path, capsys):
     assert str(out) in lines[0] and "1 bright dot(s), blur 10.0 px, 16 moments" in lines[1]
     assert io.load_capture(out).hints is not None
     (out / "mine.txt").write_text("")
-    assert cli.main(["synth", str(out), "--seed", "1", "--blur", "10"]) == 2
+    assert cli.main(["synth", str(out), "--seed", "1", "--blur", "10"]) == cli.EXIT_BAD_INPUT
     assert "mine.txt" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli.main(["synth", str(out), "--seed", "1"])  # --blur is required
