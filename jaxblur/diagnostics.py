@@ -7,6 +7,8 @@ sub-sample path and photometry, whatever path model it kept) on a problem's crop
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import cv2
 import numpy as np
 
@@ -15,7 +17,7 @@ from .fit import FitProblem, FitResult, coverage
 from .render import PSF_RADIUS, Photometry
 from .rotation import euler_to_matrix
 
-__all__ = ["model_images", "shot_gain", "streak_misfit", "masked_share", "view_angles_deg"]
+__all__ = ["Streak", "model_images", "shot_gain", "streak", "view_angles_deg"]
 
 
 def model_images(problem: FitProblem, result: FitResult):
@@ -68,18 +70,29 @@ def shot_gain(problem: FitProblem, result: FitResult) -> tuple[float, float]:
     return float(coef[1]), float(np.sqrt(A[1, 1] * max(spread, 1.0)))
 
 
-def streak_misfit(problem: FitProblem, result: FitResult) -> float:
-    """χ² per pixel of the whitened residuals on the dot's streak: the weighted pixels
-    where the fit's model image (`result` on `problem`'s crops, as in `shot_gain`)
-    differs from its background by more than 2 % of the contrast, and the 2 pixels
-    around them (where a misplaced model leaves the data's own streak).
+class Streak(NamedTuple):
+    """How a fit explains the dot's streak (`streak`): `misfit`, the χ² per pixel of the
+    whitened residuals on it (NaN where no pixel carries signal); `masked_share`, the
+    share of its pixels that carry no weight (0 where none is)."""
 
-    ≈ 1 where the model explains the streak to the noise. The crop's residual RMS says
-    the same diluted by the background pixels around the streak, and it is read against a
-    σ that is itself estimated from the crop's border (a few % error): a fit in a wrong
-    basin shows here first (`search.SearchSettings.loop_misfit`). NaN where no pixel carries signal.
+    misfit: float
+    masked_share: float
+
+
+def streak(problem: FitProblem, result: FitResult) -> Streak:
+    """The streak: the pixels where the fit's model image (`result` on `problem`'s crops,
+    as in `shot_gain`) differs from its background by more than 2 % of the contrast, in
+    each camera with weighted pixels.
+
+    `misfit` takes the weighted ones and the 2 pixels around them (where a misplaced model
+    leaves the data's own streak): ≈ 1 where the model explains the streak to the noise.
+    The crop's residual RMS says the same diluted by the background pixels around the
+    streak, and it is read against a σ that is itself estimated from the crop's border (a
+    few % error): a fit in a wrong basin shows here first
+    (`search.SearchSettings.loop_misfit`). `masked_share` counts the streak's pixels with
+    no weight: clipped at the sensor's range, or outside the camera's valid rays.
     """
-    chi2, n = 0.0, 0
+    chi2, n, masked, total = 0.0, 0, 0, 0
     for c, m, keep in model_images(problem, result):
         b, a = (float(x) for x in result.photometry[c, :2])
         dot = (np.abs(m - b) > 0.02 * abs(a)).astype(np.uint8)
@@ -87,22 +100,9 @@ def streak_misfit(problem: FitProblem, result: FitResult) -> float:
         w = np.asarray(problem.weight[c])[near]
         chi2 += float(np.sum(((np.asarray(problem.observed[c])[near] - m[near]) * w) ** 2))
         n += int(near.sum())
-    return chi2 / n if n else float("nan")
-
-
-def masked_share(problem: FitProblem, result: FitResult) -> float:
-    """The share of the dot's streak pixels (where the fit's model image differs from its
-    background by more than 2 % of the contrast, both crops) that carry no weight: clipped
-    at the sensor's range, or outside the camera's valid rays. 0 where none is."""
-    masked, total = 0, 0
-    for c in range(2):
-        cov = coverage(problem.crops[c], problem.target, result.r_sub, result.D_sub)
-        m = np.asarray(Photometry(*result.photometry[c]).apply(cov, PSF_RADIUS))
-        b, a = (float(x) for x in result.photometry[c, :2])
-        dot = np.abs(m - b) > 0.02 * abs(a)
-        masked += int(np.sum(dot & (np.asarray(problem.weight[c]) <= 0)))
+        masked += int(np.sum(dot.astype(bool) & ~keep))
         total += int(dot.sum())
-    return masked / total if total else 0.0
+    return Streak(chi2 / n if n else float("nan"), masked / total if total else 0.0)
 
 
 def view_angles_deg(rig: StereoRig, result: FitResult) -> tuple[float, float]:

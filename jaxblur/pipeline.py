@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import jax
 import numpy as np
 
-from .diagnostics import masked_share, shot_gain, streak_misfit, view_angles_deg
+from .diagnostics import shot_gain, streak, view_angles_deg
 from .fit import FitConfig
 from .io import Capture
 from .prepare import PreparedCapture, prepare_capture
@@ -165,12 +165,13 @@ def _verdict(
             "the model does not explain the crops to the noise; D_sd_mm and crlb_mm are "
             "optimistic",
         )
-    streak = streak_misfit(problem, r)
-    if streak > settings.streak_chi2:
+    fit_of_streak = streak(problem, r)
+    if fit_of_streak.misfit > settings.streak_chi2:
         warn(
             "streak_misfit",
-            f"χ² per pixel on the streak is {streak:.2f}: the fitted path leaves the streak "
-            "unexplained (another basin, or a model that does not fit this motion)",
+            f"χ² per pixel on the streak is {fit_of_streak.misfit:.2f}: the fitted path "
+            "leaves the streak unexplained (another basin, or a model that does not fit this "
+            "motion)",
         )
     angle = max(view_angles_deg(prep.capture.rig, r))
     if angle > settings.edge_on_deg:
@@ -179,7 +180,7 @@ def _verdict(
             f"the dot's normal is {angle:.0f}° from a camera's line of sight (> "
             f"{settings.edge_on_deg:g}°): near edge-on the model over-covers the dot",
         )
-    share = masked_share(problem, r)
+    share = fit_of_streak.masked_share
     if share > 0.0:
         warn(
             "saturated",

@@ -137,21 +137,19 @@ def target_dict(f: FittedTarget) -> dict:
     }
 
 
-def _plain(x: Any) -> Any:
-    """A settings value as JSON: dataclasses and equinox modules by their fields, other
-    objects (a lineax solver) by their repr."""
-    if dataclasses.is_dataclass(x) and not isinstance(x, type):
-        return {f.name: _plain(getattr(x, f.name)) for f in dataclasses.fields(x)}
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    if x is None or isinstance(x, (bool, int, float, str)):
-        return x
-    return repr(x)
-
-
-def settings_dict(settings: Any) -> dict:
-    """The settings a result was fitted with (`pipeline.Settings`), as plain JSON."""
-    return _plain(settings)
+def settings_dict(settings: Any) -> Any:
+    """The settings a result was fitted with (`pipeline.Settings`), as plain JSON:
+    dataclasses and equinox modules by their fields, other objects (a lineax solver) by
+    their repr."""
+    if dataclasses.is_dataclass(settings) and not isinstance(settings, type):
+        return {
+            f.name: settings_dict(getattr(settings, f.name)) for f in dataclasses.fields(settings)
+        }
+    if isinstance(settings, (list, tuple)):
+        return [settings_dict(v) for v in settings]
+    if settings is None or isinstance(settings, (bool, int, float, str)):
+        return settings
+    return repr(settings)
 
 
 def rig_hash(rig: Any) -> str:

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Float
 
-from .diagnostics import streak_misfit
+from .diagnostics import streak
 from .fit import (
     FitConfig,
     FitProblem,
@@ -470,7 +470,7 @@ def _loops(prep, ks, run, best, degree: int, arc: bool, search, workers) -> list
     looped = [
         j
         for j, (k, b) in enumerate(zip(ks, best, strict=True))
-        if (arc and int(b.degree) >= 0) or streak_misfit(prep.problems[k], b) > search.loop_misfit
+        if (arc and int(b.degree) >= 0) or streak(prep.problems[k], b).misfit > search.loop_misfit
     ]
     if not looped:
         return best

@@ -99,7 +99,7 @@ def test_robustness_full_turn_is_fitted_from_a_loop_start(blur, seed):
     """experiments/robustness.py's "fullturn" captures (arcs of 290–360°) that the fit
     from the straight starts left in a back-and-forth path at degree 6: at 10 px seed 2
     (305°, seen nearly edge-on: a flat ring 10 × 3 px) 1.69 mm off, 22× its bound, its
-    streak misfit 3.1 (`diagnostics.streak_misfit`); at 3 px seed 3, 0.53 mm, 6×, misfit
+    streak misfit 3.1 (`diagnostics.streak`); at 3 px seed 3, 0.53 mm, 6×, misfit
     1.07. Raced from the loop starts (`SearchSettings.loop_misfit`): 0.011 and 0.045 mm,
     the arc, as the fits from the truth."""
     rob = _load("robustness")
