@@ -34,7 +34,7 @@ from jaxtyping import ArrayLike, Float
 
 from .camera import StereoRig
 from .render import moment_times
-from .rotation import skew
+from .rotation import normal_to_euler, skew
 
 __all__ = [
     "Blob",
@@ -632,11 +632,7 @@ def initial_path(
     mid = 0.5 * (P[0] + P[1])
     views = [mid - np.asarray(cam.center, float) for cam in rig.cameras]
     n = sum(v / np.linalg.norm(v) for v in views)
-    n = n / np.linalg.norm(n)
-    # R(rx, ry, 0) e_z = (sin ry cos rx, −sin rx, cos ry cos rx).
-    rx = math.atan2(-n[1], math.hypot(n[0], n[2]))
-    ry = math.atan2(n[0], n[2])
-    r = np.tile(np.array([rx, ry, 0.0]), (int(moments), 1))
+    r = np.tile(normal_to_euler(n), (int(moments), 1))
     return r, D
 
 

@@ -53,9 +53,11 @@ from .fit import (
     with_photometry_pins,
     without_offsets,
 )
+from .metrics import path_error
 from .path import ARC_ROWS
 from .prepare import PreparedCapture, monocular, view_start
 from .render import moment_times
+from .rotation import euler_to_matrix, normal_to_euler
 
 __all__ = [
     "SearchSettings",
@@ -66,15 +68,19 @@ __all__ = [
     "one_by_one",
     "as_batch",
     "fit_dots",
+    "search_dots",
+    "Searched",
+    "Rival",
     "loop_starts",
+    "mirrored_tilt",
     "default_workers",
 ]
 
 # A dot's starts by strategy (`SearchSettings.starts`).
 STARTS = {
-    "views": ("left", "right"),
+    "views": ("left", "right", "paired"),
     "ends": ("ends",),
-    "all": ("ends", "depth", "left", "right"),
+    "all": ("ends", "depth", "left", "right", "paired"),
 }
 
 
@@ -105,6 +111,13 @@ class SearchSettings:
     arc_aic_margin: float = 10.0
     # The kept fit's PSF stage runs where freeing the PSF is predicted to lower χ² by more.
     psf_gain: float = 2.0
+    # A race winner whose normal is further than this (degrees) from a camera's line of
+    # sight races again from its tilt mirrored about that line: the other pose that the
+    # view's ellipse allows (`mirrored_tilt`).
+    twofold_deg: float = 25.0
+    # A kept fit whose χ² per streak pixel exceeds this is fitted through all stages from
+    # the race's other starts too (`search_dots`: the lower AIC kept, the other its rival).
+    rival_misfit: float = 1.15
     # A fit whose normal turns by more than this (rad) is fitted again with the tilt reversed.
     tilt_reversal_rad: float = 0.05
     # A kept fit whose streak misfit (χ² per streak pixel) exceeds this gets loop starts.
@@ -384,6 +397,46 @@ def _tilt_turn(r: FitResult) -> float:
     return float(np.max(np.abs(rr[-1, :2] - rr[0, :2])))
 
 
+def mirrored_tilt(
+    r: Float[np.ndarray, "N 3"], D: Float[np.ndarray, "N 3"], centre: Float[np.ndarray, "3"]
+) -> tuple[Float[np.ndarray, "N 3"], float]:
+    """The other attitude a circle's image allows: each moment's normal n reflected about
+    the line of sight v from the camera centre `centre` to the path's mean, n' = 2(n·v)v − n,
+    with the spin rz kept; and the angle (degrees) between n and v at mid-exposure.
+
+    Seen along v (weak perspective), a circle of normal n images as an ellipse whose axis
+    ratio is |n·v| and whose minor axis is n's projection on the image plane, up to sign: n
+    and n' give the same ellipse (the two classical solutions of the circle-pose problem).
+    The other camera tells them apart, but a fit started from one may stay there.
+    """
+    r = np.asarray(r, dtype=float)
+    v = np.mean(np.asarray(D, dtype=float), axis=0) - np.asarray(centre, dtype=float)
+    v /= np.linalg.norm(v)
+    R = np.asarray(euler_to_matrix(r))
+    n = R[:, :, 2]
+    m = 2.0 * (n @ v)[:, None] * v - n
+    # R = Rz·Ry·Rx: with rz kept, Ry·Rx e_z = Rz(rz)ᵀ n' = (sin ry cos rx, −sin rx, cos ry cos rx).
+    c, s = np.cos(r[:, 2]), np.sin(r[:, 2])
+    mx, my = c * m[:, 0] + s * m[:, 1], -s * m[:, 0] + c * m[:, 1]
+    rx = np.arctan2(-my, np.hypot(mx, m[:, 2]))
+    ry = np.arctan2(mx, m[:, 2])
+    k = len(r) // 2
+    angle = float(np.degrees(np.arccos(min(abs(float(n[k] @ v)), 1.0))))
+    return np.stack([rx, ry, r[:, 2]], axis=1), angle
+
+
+def _mirrored(prep, ks, best, search) -> list[tuple[int, FitProblem]]:
+    """Problems from the kept fits' tilts mirrored about each camera's line of sight
+    (`mirrored_tilt`), for the dots seen further than `twofold_deg` from it."""
+    out = []
+    for j, (k, b) in enumerate(zip(ks, best, strict=True)):
+        for cam in prep.capture.rig.cameras:
+            r, angle = mirrored_tilt(np.asarray(b.r), np.asarray(b.D), np.asarray(cam.center))
+            if angle > search.twofold_deg:
+                out.append((j, prep.problem_for(k, r, np.asarray(b.D))))
+    return out
+
+
 def loop_starts(D: Float[np.ndarray, "N 3"], phases: int = 6) -> list[np.ndarray]:
     """Closed-loop starts from a fitted path D (N, 3): the ellipse in the plane of D's two
     principal axes, of the same spread (a uniform sweep of a semi-axis a has standard
@@ -402,15 +455,52 @@ def loop_starts(D: Float[np.ndarray, "N 3"], phases: int = 6) -> list[np.ndarray
     return out
 
 
-def _race(prep, ks, run, plan, which, search, workers, best=None, best_problem=None):
-    """Race dots `ks` from the starts named in `which` ("ends", "depth", "left", "right")
-    under `plan` (the lowest degree, or all stages where there is no degree race): the
-    winning fit and problem of each dot. `best`/`best_problem`: earlier winners to race
-    against (raced first: a later start wins an AIC tie). Each start's fits (a view
-    start's monocular stages, then its race fit) are independent of the other starts':
-    with `workers` > 1 they run in that many threads (XLA runs a small fit's ops on one
-    core, and releases the GIL)."""
+def _pair_tilts(rig, left: FitResult, right: FitResult, min_deg: float):
+    """The attitudes two monocular fits allow, paired across the views.
+
+    Each view's fit fixes its dot's normal only up to the mirror about that view's line of
+    sight (`mirrored_tilt`) where the view sees the dot further than `min_deg` from face
+    on; of the two views' candidates, the pair whose normals agree best is the attitude
+    both images allow. Returns each view's candidate of that pair and their mean (per
+    moment, rz = 0), or None where neither view is that oblique (nothing to pair)."""
+    cands = []
+    for cam, m in zip(rig.cameras, (left, right), strict=True):
+        own = np.asarray(m.r)
+        mirror, angle = mirrored_tilt(own, np.asarray(m.D), np.asarray(cam.center))
+        cands.append([own, mirror] if angle > min_deg else [own])
+    if len(cands[0]) == len(cands[1]) == 1:
+        return None
+
+    def normals(r):
+        return np.asarray(euler_to_matrix(r))[:, :, 2]
+
+    k = len(cands[0][0]) // 2
+    a, b = min(
+        ((a, b) for a in cands[0] for b in cands[1]),
+        key=lambda ab: -abs(float(normals(ab[0])[k] @ normals(ab[1])[k])),
+    )
+    na, nb = normals(a), normals(b)
+    mean = na + np.sign(np.sum(na * nb, axis=1, keepdims=True)) * nb
+    return a, b, normal_to_euler(mean)
+
+
+def _race(
+    prep, ks, run, plan, which, search, workers, best=None, best_problem=None, best_name=None
+):
+    """Race dots `ks` from the starts named in `which` ("ends", "depth", "left", "right",
+    "paired") under `plan` (the lowest degree, or all stages where there is no degree race): the
+    winning fit, problem and start's name of each dot. `best`/`best_problem`/`best_name`:
+    earlier winners to race against (raced first: a later start wins an AIC tie).
+
+    With both view starts, their monocular fits' attitudes are paired across the views
+    (`_pair_tilts`): each view start takes its view's candidate of the pair, and, where
+    `which` names it and a view is oblique, the "paired" start (the streak-end path at the
+    pair's mean attitude) races too. The
+    monocular fits, then the race fits, of different starts are independent: with
+    `workers` > 1 they run in that many threads (XLA runs a small fit's ops on one core,
+    and releases the GIL)."""
     first = [prep.problems[k] for k in ks]
+    rig = prep.capture.rig
     cfg = prep.config
     degree_race = plan.degrees is not None
     # A view start needs the image path's shape, not its finest detail: the monocular
@@ -418,48 +508,66 @@ def _race(prep, ks, run, plan, which, search, workers, best=None, best_problem=N
     mono_degrees = tuple(sorted(set(cfg.degrees))[:2]) if degree_race else None
     mono_plan = Plan(arc=False, uncertainty=False, max_steps=search.mono_steps)
 
-    def start(name):
-        """One start's problems for dots `ks`, and their race fits."""
-        if name == "ends":
-            ps = first
-        elif name == "depth":
-            ps = [prep.alternatives[k] for k in ks]
-        else:
-            c = ("left", "right").index(name)
-            mono = [monocular(p, c, prep.capture.rig) for p in first]
-            if mono_degrees is None:
-                mono = run(mono, mono_plan, None)
-            else:
-                # The lowest degree only brings the path near (the looser `mono_stall`);
-                # the next goes on from it at the usual threshold.
-                near_plan = dataclasses.replace(
-                    mono_plan, degrees=mono_degrees[:1], stall_chi2=search.mono_stall
-                )
-                near = run(mono, near_plan, None)
-                mono = run(mono, dataclasses.replace(mono_plan, degrees=mono_degrees[1:]), near)
-            ps = [
-                prep.problem_for(
-                    k,
-                    np.asarray(m.r),
-                    view_start(prep.capture.rig, prep.targets[k], np.asarray(m.D), c),
-                )
-                for k, m in zip(ks, mono, strict=True)
-            ]
-        return ps, run(ps, plan, None)
+    def pool_map(f, items):
+        items = list(items)
+        if workers > 1 and len(items) > 1:
+            with ThreadPoolExecutor(min(workers, len(items))) as pool:
+                return list(pool.map(f, items))
+        return [f(x) for x in items]
 
-    if workers > 1 and len(which) > 1:
-        with ThreadPoolExecutor(min(workers, len(which))) as pool:
-            raced = list(pool.map(start, which))
-    else:
-        raced = [start(name) for name in which]
+    def mono_fits(name):
+        mono = [monocular(p, ("left", "right").index(name), rig) for p in first]
+        if mono_degrees is None:
+            return run(mono, mono_plan, None)
+        # The lowest degree only brings the path near (the looser `mono_stall`); the next
+        # goes on from it at the usual threshold.
+        near_plan = dataclasses.replace(
+            mono_plan, degrees=mono_degrees[:1], stall_chi2=search.mono_stall
+        )
+        near = run(mono, near_plan, None)
+        return run(mono, dataclasses.replace(mono_plan, degrees=mono_degrees[1:]), near)
+
+    views = [n for n in which if n in ("left", "right")]
+    monos = dict(zip(views, pool_map(mono_fits, views), strict=True))
+    tilts = {n: [np.asarray(m.r) for m in monos[n]] for n in views}
+    paired: dict[int, np.ndarray] = {}
+    if len(views) == 2 and "paired" in which:
+        for j in range(len(ks)):
+            pair = _pair_tilts(rig, monos["left"][j], monos["right"][j], search.twofold_deg)
+            if pair is not None:
+                tilts["left"][j], tilts["right"][j], paired[j] = pair
+    names = [n for n in which if n != "paired" or paired]
+
+    def problems(name) -> list[tuple[int, FitProblem]]:
+        """One start's (dot index, problem) pairs."""
+        if name == "ends":
+            return list(enumerate(first))
+        if name == "depth":
+            return [(j, prep.alternatives[k]) for j, k in enumerate(ks)]
+        if name == "paired":
+            return [
+                (j, prep.problem_for(ks[j], r, prep.inits[ks[j]][1])) for j, r in paired.items()
+            ]
+        c = ("left", "right").index(name)
+        return [
+            (j, prep.problem_for(k, tilts[name][j], view_start(rig, prep.targets[k], m.D, c)))
+            for j, (k, m) in enumerate(zip(ks, monos[name], strict=True))
+        ]
+
+    def race(name):
+        js, ps = zip(*problems(name), strict=True)
+        return js, ps, run(list(ps), plan, None)
+
+    raced = pool_map(race, names)
     if best is None:
-        (best_problem, best), raced = raced[0], raced[1:]
-        best, best_problem = list(best), list(best_problem)
-    for ps, rs in raced:
-        for j, (p, r) in enumerate(zip(ps, rs, strict=True)):
+        (_, best_problem, best), raced = raced[0], raced[1:]
+        best, best_problem, best_name = list(best), list(best_problem), [names[0]] * len(ks)
+        names = names[1:]
+    for name, (js, ps, rs) in zip(names, raced, strict=True):
+        for j, p, r in zip(js, ps, rs, strict=True):
             if _second_wins(best[j], r, search):
-                best[j], best_problem[j] = r, p
-    return best, best_problem
+                best[j], best_problem[j], best_name[j] = r, p, name
+    return best, best_problem, best_name
 
 
 def _loops(prep, ks, run, best, degree: int, arc: bool, search, workers) -> list[FitResult]:
@@ -497,12 +605,31 @@ def _loops(prep, ks, run, best, degree: int, arc: bool, search, workers) -> list
     return best
 
 
-def fit_dots(
+@dataclass(frozen=True)
+class Rival:
+    """The best full fit of a dot from the starts its kept fit did not come from: how much
+    higher its AIC is (≥ 0) and how far its path lies from the kept one (mm, the mean
+    distance over the moments, either order, `metrics.path_error`). A rival within a few
+    AIC units but many bounds away says that the data do not decide between two paths."""
+
+    aic_gap: float
+    shift_mm: float
+
+
+@dataclass(frozen=True)
+class Searched:
+    """A dot's kept fit and, where the search fitted one, its `Rival`."""
+
+    result: FitResult
+    rival: Rival | None = None
+
+
+def search_dots(
     prep: PreparedCapture,
     ks: Sequence[int],
     run: Runner,
     search: SearchSettings = SearchSettings(),
-) -> list[FitResult]:
+) -> list[Searched]:
     """Fit dots `ks` of a prepared capture from several starts each; keep the smallest AIC.
 
     The starts: for each camera, the path of a fit to that camera's crop alone
@@ -519,9 +646,13 @@ def fit_dots(
     by more than `tilt_reversal_rad` is fitted once more, all stages, from its own path
     with the tilt reversed in time (lower AIC kept); one that leaves its streak
     unexplained or keeps a polynomial over the arc is raced from closed-loop starts around
-    its path (`loop_starts`; lower AIC kept). `run` fits a list of problems under a `Plan`
-    (`one_by_one`, `as_batch`); the starts of a race run in `search.workers` threads, so
-    `run` must be safe to call from several threads at once.
+    its path (`loop_starts`; lower AIC kept). A race winner seen obliquely (further than
+    `twofold_deg` from a camera's line of sight) races again from its tilt mirrored about
+    each such line (`mirrored_tilt`). A kept fit that still leaves its streak not quite
+    explained (`rival_misfit`) is fitted through all stages from every other start, the
+    lower AIC kept and the other returned as its `Rival`. `run` fits a list of problems
+    under a `Plan` (`one_by_one`, `as_batch`); the starts of a race run in
+    `search.workers` threads, so `run` must be safe to call from several threads at once.
     """
     ks = list(ks)
     cfg = prep.config
@@ -534,7 +665,9 @@ def fit_dots(
     else:
         plan = Plan(arc=False)
     workers = default_workers() if search.workers is None else search.workers
-    best, best_problem = _race(prep, ks, run, plan, STARTS[search.starts], search, workers)
+    best, best_problem, best_name = _race(
+        prep, ks, run, plan, STARTS[search.starts], search, workers
+    )
     bad = (
         [j for j, b in enumerate(best) if _fits_badly(b, search)]
         if search.starts == "views"
@@ -543,7 +676,7 @@ def fit_dots(
     if bad:
         # The stereo starts, for the dots that neither view start fits (a monocular fit
         # gone astray in both views); no warning: the result is judged on its own.
-        more, more_problem = _race(
+        more, more_problem, more_name = _race(
             prep,
             [ks[j] for j in bad],
             run,
@@ -553,9 +686,16 @@ def fit_dots(
             workers,
             best=[best[j] for j in bad],
             best_problem=[best_problem[j] for j in bad],
+            best_name=[best_name[j] for j in bad],
         )
-        for j, r, p in zip(bad, more, more_problem, strict=True):
-            best[j], best_problem[j] = r, p
+        for j, r, p, name in zip(bad, more, more_problem, more_name, strict=True):
+            best[j], best_problem[j], best_name[j] = r, p, name
+    mirrored = _mirrored(prep, ks, best, search)
+    if mirrored:
+        js, ps = zip(*mirrored, strict=True)
+        for j, p, r in zip(js, ps, run(list(ps), plan, None), strict=True):
+            if float(r.aic) < float(best[j].aic):
+                best[j], best_problem[j], best_name[j] = r, p, "mirrored"
     if degree_race:
         higher = tuple(d for d in sorted(set(cfg.degrees)) if d > lowest)
         best = run(best_problem, Plan(degrees=higher), best)  # then the arc, with `cfg.arc`
@@ -570,6 +710,45 @@ def fit_dots(
                 best[j] = alt
     if degree_race:
         best = _loops(prep, ks, run, best, max(cfg.degrees), cfg.arc, search, workers)
+    best, rivals = _rivals(prep, ks, run, best, best_name, search, workers)
     # Report the streak-end path as the initial path (the contract's initial_moments).
     first = [prep.problems[k] for k in ks]
-    return [dataclasses.replace(b, r0=p.r0, D0=p.D0) for b, p in zip(best, first, strict=True)]
+    return [
+        Searched(dataclasses.replace(b, r0=p.r0, D0=p.D0), rival)
+        for b, p, rival in zip(best, first, rivals, strict=True)
+    ]
+
+
+def fit_dots(
+    prep: PreparedCapture,
+    ks: Sequence[int],
+    run: Runner,
+    search: SearchSettings = SearchSettings(),
+) -> list[FitResult]:
+    """The kept fit of each of dots `ks` (`search_dots` without the rivals)."""
+    return [s.result for s in search_dots(prep, ks, run, search)]
+
+
+def _rivals(prep, ks, run, best, names, search, workers):
+    """The dots whose kept fit leaves their streak not quite explained (`rival_misfit`)
+    fitted through all stages from each start of the race that their kept fit did not
+    come from; the lower AIC is kept, and each such dot's `Rival` is the other."""
+    rivals: list[Rival | None] = [None] * len(ks)
+    flagged = [
+        j
+        for j, (k, b) in enumerate(zip(ks, best, strict=True))
+        if streak(prep.problems[k], b).misfit > search.rival_misfit
+    ]
+    best = list(best)
+    for name in sorted({names[j] for j in flagged}):
+        js = [j for j in flagged if names[j] == name]
+        others = tuple(s for s in STARTS["all"] if s != name)
+        alt, _, _ = _race(prep, [ks[j] for j in js], run, Plan(), others, search, workers)
+        for j, a in zip(js, alt, strict=True):
+            kept, other = (a, best[j]) if float(a.aic) < float(best[j].aic) else (best[j], a)
+            best[j] = kept
+            rivals[j] = Rival(
+                aic_gap=float(other.aic) - float(kept.aic),
+                shift_mm=float(path_error(np.asarray(other.D), np.asarray(kept.D))),
+            )
+    return best, rivals
