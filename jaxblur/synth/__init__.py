@@ -11,32 +11,65 @@ renderer to its own output:
 | samples per pixel | 1 | 64 (8 × 8) |
 | exposure | N moments × few substeps, piecewise linear | 256 times on the continuous path |
 
-then Gaussian read noise (optionally shot noise) and quantisation to 8 or 16 bits.
+then Gaussian read noise (optionally shot noise) and quantisation to 8, 12 or 16 bits.
 
 `synthesize` writes a capture folder (the input contract, through `jaxblur.io`) with a
 `truth.json` beside the images; `jaxblur synth` is its command line.
 
-The package's files: `scene` (the rig, the helical paths, their images), `placement` (random
-paths placed in view and scaled to a blur), `hifi` (the renderer, gray levels and noise),
-`capture` (`synthesize`: folders with truth). Every public name is importable from
-`jaxblur.synth`.
+Off the canonical scenario (to score the fit on captures it was not tuned on): other path
+families (`families`: oblique dots, accelerating lines, Bézier curves with a turning normal,
+motion along the line of sight, tumbling arcs), a wide distorting lens (`wide_rig`) with the
+dots placed off the image centre (`place_off_centre`), 12-bit data with a saturated core
+(`synthesize(bits=12)`), and touching pairs of dots on one part (`synthesize(pair_mm=)`).
+
+The package's files: `scene` (the rigs, the helical paths, their images), `families` (the
+other path families), `placement` (random paths placed in view and scaled to a blur, touching
+pairs), `hifi` (the renderer, gray levels and noise), `capture` (`synthesize`: folders with
+truth). Every public name is importable from `jaxblur.synth`.
 """
 
 from .capture import CAPTURE_FILES, synthesize
+from .families import (
+    RIG_EYE_MM,
+    SIGHTLINE_LATERAL,
+    AcceleratingLine,
+    BezierPath,
+    ObliquePath,
+    OffPath,
+    RigidOffset,
+    SightlinePath,
+    draw_accelerating_line,
+    draw_bezier,
+    draw_oblique,
+    draw_off_path,
+    draw_sightline,
+    normal_to_euler,
+)
 from .hifi import add_noise, crop_box, gray_levels, render_capture, render_clean, render_path_crop
-from .placement import random_path, random_paths
+from .placement import (
+    place_canonical,
+    place_off_centre,
+    random_pair,
+    random_path,
+    random_paths,
+    streak_gap_px,
+)
 from .scene import (
     BASELINE_MM,
     DEPTH_MM,
     IMAGE_SIZE,
     RADIUS_MM,
     VERGENCE_RAD,
+    WIDE_DIST,
+    WIDE_FOCAL_PX,
     HelicalPath,
     PathTruth,
     canonical_rig,
+    draw_helical,
     image_extent,
     mid_exposure_px,
     path_bbox,
+    wide_rig,
 )
 
 __all__ = [
@@ -61,4 +94,26 @@ __all__ = [
     "VERGENCE_RAD",
     "DEPTH_MM",
     "RADIUS_MM",
+    "wide_rig",
+    "WIDE_FOCAL_PX",
+    "WIDE_DIST",
+    "draw_helical",
+    "place_canonical",
+    "place_off_centre",
+    "random_pair",
+    "streak_gap_px",
+    "normal_to_euler",
+    "OffPath",
+    "draw_off_path",
+    "ObliquePath",
+    "draw_oblique",
+    "AcceleratingLine",
+    "draw_accelerating_line",
+    "BezierPath",
+    "draw_bezier",
+    "SightlinePath",
+    "draw_sightline",
+    "RigidOffset",
+    "RIG_EYE_MM",
+    "SIGHTLINE_LATERAL",
 ]

@@ -7,6 +7,7 @@ dot is during the exposure and where its image lies, with no rendering.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax
@@ -22,6 +23,10 @@ __all__ = [
     "HelicalPath",
     "PathTruth",
     "canonical_rig",
+    "wide_rig",
+    "WIDE_FOCAL_PX",
+    "WIDE_DIST",
+    "draw_helical",
     "path_bbox",
     "image_extent",
     "mid_exposure_px",
@@ -41,7 +46,12 @@ RIG_STREAM, SCENE_STREAM, NOISE_STREAM = 1, 2, 3
 
 
 # ------------------------------------------------------------------------------------ rig
-def canonical_rig(seed: int | None = None) -> StereoRig:
+def canonical_rig(
+    seed: int | None = None,
+    *,
+    focal_px: float = 2500.0,
+    dist: Sequence[float] = (-0.12, 0.05, 1e-4, 1e-4),
+) -> StereoRig:
     """The canonical stereo rig: two 1920×1080 cameras, f ≈ 2500 px, 300 mm baseline.
 
     The left camera is the world frame. The right camera's centre is at (+300, 0, 0) mm in
@@ -54,16 +64,21 @@ def canonical_rig(seed: int | None = None) -> StereoRig:
     pixels off the centre. With a `seed`, every intrinsic (fx, fy, cx, cy and the four
     distortion coefficients, each camera on its own) is scaled by a factor uniform in
     [0.99, 1.01], so that nothing downstream can depend on the exact round values.
+
+    `focal_px` (fx = fy) and `dist` (k1, k2, p1, p2 in OpenCV's order; k3 = 0) replace the
+    canonical lens in both cameras, the rest of the rig unchanged (see `wide_rig`).
     """
+    dist = tuple(float(d) for d in dist)
+    if len(dist) != 4:
+        raise ValueError(f"`canonical_rig(dist={dist})` must be (k1, k2, p1, p2)")
+    if not focal_px > 0:
+        raise ValueError(f"`canonical_rig(focal_px={focal_px})` must be > 0")
+    f = float(focal_px)
     w, h = IMAGE_SIZE
     nominal = (
         # fx, fy, cx, cy, k1, k2, p1, p2
-        np.array(
-            [2500.0, 2500.0, 0.5 * (w - 1) + 3.2, 0.5 * (h - 1) - 2.1, -0.12, 0.05, 1e-4, 1e-4]
-        ),
-        np.array(
-            [2500.0, 2500.0, 0.5 * (w - 1) - 2.7, 0.5 * (h - 1) + 1.8, -0.12, 0.05, 1e-4, 1e-4]
-        ),
+        np.array([f, f, 0.5 * (w - 1) + 3.2, 0.5 * (h - 1) - 2.1, *dist]),
+        np.array([f, f, 0.5 * (w - 1) - 2.7, 0.5 * (h - 1) + 1.8, *dist]),
     )
     if seed is not None:
         rng = np.random.default_rng([RIG_STREAM, int(seed)])
@@ -79,6 +94,24 @@ def canonical_rig(seed: int | None = None) -> StereoRig:
     K1, D1 = K_dist(nominal[0])
     K2, D2 = K_dist(nominal[1])
     return StereoRig.from_opencv(K1, D1, K2, D2, R, T, IMAGE_SIZE)
+
+
+# A wide, strongly distorting lens on the canonical rig (docs/results.md, robustness).
+WIDE_FOCAL_PX = 1400.0
+WIDE_DIST = (-0.3, 0.1, 1e-4, 1e-4)
+
+
+def wide_rig(seed: int | None = None) -> StereoRig:
+    """The canonical rig with a wide lens in both cameras: f = 1400 px, (k1, k2, p1, p2) =
+    (−0.3, 0.1, 1e−4, 1e−4), 1920×1080 (jittered by ±1 % with a `seed`, as
+    `canonical_rig`).
+
+    At the image corners (radius ≈ 0.79 in normalised coordinates) the radial factor
+    1 + k1 r² + k2 r⁴ is ≈ 0.85: ≈ 100 px of distortion, against ≈ 40 px for the canonical
+    lens. A 5 mm dot at 1 m is ≈ 7 px in radius. Place dots off the image centre
+    (`placement.place_off_centre`) for the distortion to matter.
+    """
+    return canonical_rig(seed, focal_px=WIDE_FOCAL_PX, dist=WIDE_DIST)
 
 
 # ------------------------------------------------------------------------------------ paths
@@ -210,6 +243,33 @@ _PATH_FIELDS = (
 )
 
 
+def draw_helical(rng: np.random.Generator) -> HelicalPath:
+    """The canonical family: a helical arc of unit radius about a random axis, centred at 0
+    (`placement.random_path` places it and scales it to a blur).
+
+    Axis and e1 random, phase uniform, span 90–270°, pitch ±0.3, a drift in depth ±1 (all
+    against the unit radius); the normal tilted by ±0.25 rad in rx and ry, turning by
+    ±0.05 rad in each over the exposure.
+    """
+    axis = rng.normal(size=3)
+    e1 = rng.normal(size=3)
+    e1 -= (e1 @ axis) / (axis @ axis) * axis
+    return HelicalPath(
+        np.zeros(3),
+        axis=axis,
+        e1=e1,
+        radius_mm=1.0,
+        phase_rad=rng.uniform(0.0, 2.0 * np.pi),
+        span_rad=rng.uniform(0.5, 1.5) * np.pi,
+        pitch_mm=rng.uniform(-0.3, 0.3),
+        drift_mm=(0.0, 0.0, rng.uniform(-1.0, 1.0)),  # the drift in depth
+        # A slow tilt: the normal turns by at most ~0.07 rad during the exposure. The spin
+        # rz about the normal is invisible on a circle, so it stays 0.
+        r_mid_rad=(rng.uniform(-0.25, 0.25), rng.uniform(-0.25, 0.25), 0.0),
+        r_rate_rad=(rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05), 0.0),
+    )
+
+
 class PathTruth(eqx.Module):
     """One target's truth: the continuous path and its N per-moment poses.
 
@@ -217,15 +277,17 @@ class PathTruth(eqx.Module):
     centre's image in the left camera over the whole exposure.
     """
 
-    path: HelicalPath
+    path: eqx.Module  # a HelicalPath, or another shape (`placement.random_path`'s draw_shape)
     t: Float[Array, "N"]
     r: Float[Array, "N 3"]
     D: Float[Array, "N 3"]
     blur_px: float = eqx.field(static=True)
 
     @classmethod
-    def of(cls, path: HelicalPath, moments: int, camera: Camera) -> PathTruth:
-        t, r, D = path.moments(moments)
+    def of(cls, path: eqx.Module, moments: int, camera: Camera) -> PathTruth:
+        """The truth of `path` (anything with `pose(t) -> (r, D)`) at N = `moments`."""
+        t = moment_times(moments)
+        r, D = path.pose(t)
         return cls(path, jnp.asarray(t), r, D, image_extent(camera, path))
 
 
