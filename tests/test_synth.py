@@ -230,7 +230,7 @@ def test_add_noise_levels_and_dtypes():
     clipped = synth.add_noise(np.array([[-5.0, 300.0]]), rng, noise_sigma=0.0)
     assert clipped.tolist() == [[0, 255]]
     with pytest.raises(ValueError, match="bits"):
-        synth.add_noise(flat, rng, bits=12)
+        synth.add_noise(flat, rng, bits=10)
 
 
 # ---------------------------------------------------------------------------------- folders

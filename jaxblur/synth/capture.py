@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import shutil
 import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -13,8 +13,8 @@ import numpy as np
 from ..camera import StereoRig
 from ..io import write_capture, write_result
 from .hifi import gray_levels, render_capture
-from .placement import random_paths
-from .scene import IMAGE_SIZE, RADIUS_MM, SCENE_STREAM, HelicalPath, canonical_rig, mid_exposure_px
+from .placement import DrawShape, Place, random_paths
+from .scene import IMAGE_SIZE, RADIUS_MM, SCENE_STREAM, canonical_rig, mid_exposure_px
 
 __all__ = ["CAPTURE_FILES", "synthesize"]
 
@@ -74,7 +74,10 @@ def synthesize(
     time_samples: int = 256,
     supersample: int = 8,
     psf_sigma_px: float = 0.0,
-    draw_shape: Callable[[np.random.Generator], HelicalPath] | None = None,
+    draw_shape: DrawShape | None = None,
+    place: Place | None = None,
+    pair_mm: float | None = None,
+    saturation: bool | None = None,
 ) -> dict:
     """Write a canonical synthetic capture folder with its truth; return the truth dict.
 
@@ -88,12 +91,27 @@ def synthesize(
                       "moments": [{"t": t_i, "D_mm": [x, y, z], "r_rad": [rx, ry, rz]}, ...],
                       "path": {helix parameters of `HelicalPath`}}, ...]}
 
-    The rig is `canonical_rig(seed)` (intrinsics jittered by ±1 %) unless given;
-    `psf_sigma_px` blurs the dots by the optics (`render_clean`) and `draw_shape` replaces
-    the canonical helical arcs (`random_path`), both to test the fit off the canonical
-    scenario. The folder
-    is built in a temporary sibling and moved into place (see `_place`), so no reader ever
-    sees a half-written capture or a truth.json that belongs to other images.
+    The rig is `canonical_rig(seed)` (intrinsics jittered by ±1 %) unless given. Off the
+    canonical scenario: `psf_sigma_px` blurs the dots by the optics (`render_clean`);
+    `draw_shape` replaces the canonical helical arcs by another family's shapes
+    (`random_path`, `jaxblur.synth.families`, whose "path" in truth.json has a "family"
+    key); `place` puts the dots elsewhere in view (`place_off_centre`; with `wide_rig`
+    where its distortion matters).
+
+    `bits` is 8 (uint8 files), 16 or 12 (uint16 files; 12: levels 0–4095, clipped there as
+    a 12-bit sensor clips: with `contrast` ≥ 235 the dot's core saturates). `saturation`:
+    whether capture.json gives ``"saturation": 2^bits − 1``, the level where the data clip;
+    by default (None) for 12 bits only, where the files' own maximum (65535) is not it.
+    truth.json then has "saturation" too. "dot" in truth.json is the level before clipping.
+
+    `pair_mm`: each of the `n_targets` dots gets a twin on the same part, `pair_mm` apart
+    in the dots' plane (`random_pair`: the same motion and attitude, a random direction,
+    the two streaks touching or overlapping in at least one image). Both are listed in
+    truth.json's "targets", each with its own per-moment poses and with "part" (the pair's
+    index, the ids 2k and 2k + 1); truth.json has "pair_mm".
+
+    The folder is built in a temporary sibling and moved into place (see `_place`), so no
+    reader ever sees a half-written capture or a truth.json that belongs to other images.
     """
     from .. import __version__
 
@@ -104,9 +122,20 @@ def synthesize(
     rig = canonical_rig(seed) if rig is None else rig
     if rig.image_size is None:
         rig = StereoRig(rig.left, rig.right, IMAGE_SIZE)
+    if saturation is None:
+        saturation = bits == 12
+    gray_levels(bits, polarity, background, contrast)  # refuse bad levels before any work
     rng = np.random.default_rng([SCENE_STREAM, int(seed)])
     truths = random_paths(
-        rng, moments, blur_px, rig, n_targets=n_targets, radius_mm=radius_mm, draw_shape=draw_shape
+        rng,
+        moments,
+        blur_px,
+        rig,
+        n_targets=n_targets,
+        radius_mm=radius_mm,
+        draw_shape=draw_shape,
+        place=place,
+        pair_mm=pair_mm,
     )
     left, right = render_capture(
         rig,
@@ -142,10 +171,15 @@ def synthesize(
                 "path": tr.path.to_dict(),
             }
         )
+        if pair_mm is not None:
+            targets[-1]["part"] = k // 2
     capture = {
         "target": {"kind": "dot", "radius_mm": float(radius_mm), "polarity": polarity},
         "moments": int(moments),
     }
+    top = 2**bits - 1
+    if saturation:
+        capture["saturation"] = top
     if hints:
         capture["targets"] = [
             {
@@ -171,6 +205,10 @@ def synthesize(
         "psf_sigma_px": float(psf_sigma_px),
         "targets": targets,
     }
+    if saturation:
+        truth["saturation"] = top
+    if pair_mm is not None:
+        truth["pair_mm"] = float(pair_mm)
 
     out.parent.mkdir(parents=True, exist_ok=True)
     # A sibling (same filesystem, so the final rename is atomic); os.mkdir, not mkdtemp,

@@ -137,18 +137,28 @@ def crop_box(bbox, size, shape=None, margin: int = 4, multiple: int = 16):
     return u0, v0, W, H
 
 
+# The sensor depths rendered, and the scale from 8-bit units to each one's levels:
+# (2^bits − 1) / 255. 12-bit data is written in 16-bit files (levels 0–4095).
+_SCALES = {8: 1.0, 12: 4095.0 / 255.0, 16: 257.0}
+
+
+def _check_bits(bits: int) -> float:
+    if bits not in _SCALES:
+        raise ValueError(f"`bits={bits}` must be 8, 12 or 16")
+    return _SCALES[bits]
+
+
 def gray_levels(bits: int, polarity: str, background: float, contrast: float):
     """(background, contrast, scale) in the file's gray levels.
 
     Levels are given in 8-bit units, as the canonical scenario states them (background 20, dot 200);
-    a 16-bit capture is the same scene on the finer scale (× 257 = 65535 / 255). "dark"
-    swaps the two levels (background 200, dot 20).
+    a 16-bit capture is the same scene on the finer scale (× 257 = 65535 / 255), a 12-bit
+    one on × 4095 / 255 ≈ 16.06 (levels up to 4095, in 16-bit files). "dark" swaps the two
+    levels (background 200, dot 20).
     """
-    if bits not in (8, 16):
-        raise ValueError(f"`bits={bits}` must be 8 or 16")
+    scale = _check_bits(bits)
     if polarity not in ("bright", "dark"):
         raise ValueError(f"`polarity={polarity!r}` must be 'bright' or 'dark'")
-    scale = 1.0 if bits == 8 else 257.0
     if polarity == "dark":
         background, contrast = background + contrast, -contrast
     return background * scale, contrast * scale, scale
@@ -174,11 +184,14 @@ def render_clean(
     """Noise-free (left, right) float images, in the file's gray levels (see `render_capture`).
 
     Background everywhere, plus contrast × coverage in a crop around each dot's path
-    (bounding box of its image + 4 px, rendered by `render_path_crop`). Dots add up, so
-    crops may overlap as long as the dots do not. `psf_sigma_px` > 0 blurs the dots'
-    light with a Gaussian of that σ (pixels) before it is added: the optics' blur, which
-    the fit estimates as each camera's PSF (`fit.FitConfig.psf`; the whole image is
-    filtered, so no crop clips it).
+    (bounding box of its image + 4 px, rendered by `render_path_crop`). The dots' coverages
+    add up: exact wherever no ray meets two dots at one instant, as for separate markers on
+    one part (disjoint discs in one plane: `placement.random_pair`), whose streaks may
+    overlap in the image while at each instant a pixel's sample sees one marker at most.
+    Dots whose images overlap at one instant (one hiding another) would be counted twice.
+    `psf_sigma_px` > 0 blurs the dots' light with a Gaussian of that σ (pixels) before it
+    is added: the optics' blur, which the fit estimates as each camera's PSF
+    (`fit.FitConfig.psf`; the whole image is filtered, so no crop clips it).
     """
     if not psf_sigma_px >= 0:
         raise ValueError(f"`psf_sigma_px={psf_sigma_px}` must be ≥ 0")
@@ -227,18 +240,17 @@ def add_noise(
     shot_noise: bool = False,
     gain: float = 0.02,
 ) -> UInt[np.ndarray, "H W"]:
-    """Read noise, optional shot noise, then rounding and clipping to `bits` (uint8/uint16).
+    """Read noise, optional shot noise, then rounding and clipping to `bits`: uint8 for 8,
+    uint16 for 12 (levels 0–4095, a 12-bit sensor's clip) and 16.
 
     `clean` is in the file's gray levels; `noise_sigma` and `gain` are in 8-bit units (× 257
-    for 16 bits). Read noise is Gaussian with σ = noise_sigma; shot noise is the Gaussian
-    approximation of Poisson noise, variance gain × signal (gain: gray levels per electron;
-    0.02 gives σ ≈ 2 at level 200).
+    for 16 bits, × 4095 / 255 for 12). Read noise is Gaussian with σ = noise_sigma; shot
+    noise is the Gaussian approximation of Poisson noise, variance gain × signal (gain: gray
+    levels per electron; 0.02 gives σ ≈ 2 at level 200).
     """
-    if bits not in (8, 16):
-        raise ValueError(f"`bits={bits}` must be 8 or 16")
+    scale = _check_bits(bits)
     if not noise_sigma >= 0 or not gain >= 0:
         raise ValueError(f"`noise_sigma={noise_sigma}` and `gain={gain}` must be ≥ 0")
-    scale = 1.0 if bits == 8 else 257.0
     var = np.full(clean.shape, (noise_sigma * scale) ** 2)
     if shot_noise:
         var = var + gain * scale * np.maximum(clean, 0.0)
@@ -268,7 +280,9 @@ def render_capture(
 
     Gray levels are in 8-bit units: bright dots are background + contrast (20 and 200
     by default) on `background`; polarity "dark" swaps the levels (dots of 20 on 200). For
-    bits=16 every level and the noise are scaled by 257. The images are rendered at high
+    bits=16 every level and the noise are scaled by 257, for bits=12 by 4095 / 255 (and
+    clipped at 4095: a contrast above 255 − background, 235 with the default background,
+    saturates the dot's fully covered core). The images are rendered at high
     fidelity (`render_path_crop`: hard edge, supersample² samples per pixel, `time_samples`
     times on the continuous path), optionally blurred by the optics (`psf_sigma_px`, see
     `render_clean`), then `add_noise` with a generator seeded by `seed` (independent
