@@ -1,6 +1,8 @@
 """Tests of jaxblur.synth: the canonical rig, the paths, the high-fidelity renderer (against
 analytic areas and against the fit's own model), noise, quantisation, the capture folder and
-its truth, determinism and the `jaxblur synth` command.
+its truth, determinism and the `jaxblur synth` command; the conditions off the canonical
+scenario (path families, the wide lens off the image centre, 12-bit files, touching pairs)
+by their geometry and their files, without fitting.
 
 Full 1920×1080 captures are written a few times only (module fixtures); everything that can
 be checked on one crop is checked on one crop. One crop shape (48×48) is reused where
@@ -11,6 +13,7 @@ import json
 import math
 
 import cv2
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -341,3 +344,169 @@ def test_cli(tmp_path, capsys):
     assert "mine.txt" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli.main(["synth", str(out), "--seed", "1"])  # --blur is required
+
+
+# ---------------------------------------------------------------------- off the canonical
+def _normal(r):
+    return np.asarray(euler_to_matrix(jnp.asarray(r)))[..., :, 2]
+
+
+def _angle(a, b):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    c = a @ b / (np.linalg.norm(a) * np.linalg.norm(b))
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+@pytest.mark.parametrize("theta", [30.0, 50.0, 65.0, 75.0])
+def test_oblique_normal_is_theta_from_the_line_of_sight(rig, theta):
+    eye = 0.5 * (np.asarray(rig.left.center) + np.asarray(rig.right.center))
+    np.testing.assert_allclose(eye, synth.RIG_EYE_MM, atol=1e-9)
+    draw = lambda g: synth.draw_oblique(g, theta_deg=theta)  # noqa: E731
+    tr = synth.random_path(np.random.default_rng(int(theta)), 16, BLUR, rig, draw_shape=draw)
+    assert tr.blur_px == pytest.approx(BLUR, abs=1e-6)
+    r, D = tr.path.pose(np.array([0.0, 0.5, 1.0]))
+    np.testing.assert_allclose(np.asarray(D[1]), np.asarray(tr.path.centre_mm), atol=1e-12)
+    n = _normal(r)
+    # θ from the direction of sight eye → dot (the unsigned angle of the normal's line with
+    # the line of sight; the normal points away from the rig, as the fit's start orients it).
+    sight = np.asarray(D[1]) - eye
+    assert math.degrees(_angle(n[1], sight)) == pytest.approx(theta, abs=1e-9)
+    assert math.degrees(_angle(n[1], -sight)) == pytest.approx(180.0 - theta, abs=1e-9)
+    assert 0.0 < _angle(n[0], n[2]) <= 0.0708  # the slow turn
+    assert np.all(np.asarray(r)[:, 2] == 0.0)
+    d = tr.path.to_dict()
+    assert d["family"] == "oblique" and d["theta_rad"] == pytest.approx(math.radians(theta))
+
+
+def test_accelerating_line_triples_its_speed(rig):
+    tr = synth.random_path(
+        np.random.default_rng(2), 16, BLUR, rig, draw_shape=synth.draw_accelerating_line
+    )
+    assert tr.blur_px == pytest.approx(BLUR, abs=1e-6)
+    h = 1e-6
+    _, D = tr.path.pose(np.array([0.0, h, 1.0 - h, 1.0]))
+    D = np.asarray(D)
+    v0, v1 = np.linalg.norm(D[1] - D[0]) / h, np.linalg.norm(D[3] - D[2]) / h
+    assert v1 / v0 == pytest.approx(3.0, rel=1e-5)
+    assert float(tr.path.speed(1.0) / tr.path.speed(0.0)) == pytest.approx(3.0, rel=1e-12)
+    # Straight: every position on the line through the ends.
+    _, P = tr.path.pose(np.linspace(0.0, 1.0, 9))
+    P = np.asarray(P) - D[0]
+    u = (D[3] - D[0]) / np.linalg.norm(D[3] - D[0])
+    np.testing.assert_allclose(np.cross(P, u), 0.0, atol=1e-9)
+
+
+def test_bezier_normal_turns_by_the_drawn_angle(rig):
+    tr = synth.random_path(np.random.default_rng(3), 16, BLUR, rig, draw_shape=synth.draw_bezier)
+    turn = float(tr.path.turn_rad)
+    assert 0.3 <= turn <= 0.6
+    r, D = tr.path.pose(np.linspace(0.0, 1.0, 5))
+    n = _normal(r)
+    assert _angle(n[0], n[-1]) == pytest.approx(turn, abs=1e-9)
+    np.testing.assert_allclose(n[2], np.asarray(tr.path.normal_mid), atol=1e-12)
+    # At a constant rate about one axis: a quarter of the turn between samples.
+    for a, b in zip(n[:-1], n[1:], strict=True):
+        assert _angle(a, b) == pytest.approx(turn / 4, abs=1e-9)
+    # Not linear in the Euler angles.
+    assert np.max(np.abs(np.asarray(r[2]) - 0.5 * np.asarray(r[0] + r[4]))) > 1e-4
+    np.testing.assert_allclose(np.asarray(D[2]), np.asarray(tr.path.centre_mm), atol=1e-9)
+
+
+def test_sightline_moves_along_the_left_cameras_line_of_sight(rig):
+    tr = synth.random_path(np.random.default_rng(4), 16, BLUR, rig, draw_shape=synth.draw_sightline)
+    assert tr.blur_px == pytest.approx(BLUR, abs=1e-6)
+    v = np.asarray(tr.path.velocity())
+    sight = np.asarray(tr.path.centre_mm) - np.asarray(rig.left.center)
+    along = abs(v @ sight) / np.linalg.norm(sight)
+    lateral = np.linalg.norm(np.cross(v, sight)) / np.linalg.norm(sight)
+    assert lateral / along == pytest.approx(synth.SIGHTLINE_LATERAL, rel=1e-9)
+    assert along > 25.0  # mm of depth for 10 px of image blur
+    assert synth.image_extent(rig.right, tr.path) > 1.5 * BLUR  # seen across in the right
+
+
+def test_wide_rig_and_dots_off_the_image_centre():
+    nominal = synth.wide_rig()
+    for cam in nominal.cameras:
+        K, dist, _, _ = cam.to_opencv()
+        assert K[0, 0] == K[1, 1] == 1400.0
+        np.testing.assert_array_equal(dist, [-0.3, 0.1, 1e-4, 1e-4, 0.0])
+    assert nominal.image_size == (1920, 1080)
+    wide = synth.wide_rig(SEED)
+    ratio = np.asarray(wide.left.dist)[:2] / np.array([-0.3, 0.1])
+    assert np.all(np.abs(ratio - 1.0) <= 0.01)
+    for s in range(3):
+        tr = synth.random_path(
+            np.random.default_rng(s), 16, BLUR, wide, place=synth.place_off_centre
+        )
+        uv = np.array(synth.mid_exposure_px(wide.left, tr.path))
+        pp = np.array([float(wide.left.cx), float(wide.left.cy)])
+        assert np.linalg.norm(uv - pp) == pytest.approx(600.0, abs=1e-6)
+        assert np.linalg.norm(uv - np.array([959.5, 539.5])) >= 550.0
+        for cam in wide.cameras:
+            u0, v0, u1, v1 = synth.path_bbox(cam, tr.path)
+            assert u0 >= 48 and v0 >= 48 and u1 <= 1920 - 1 - 48 and v1 <= 1080 - 1 - 48
+        # Where the distortion matters: tens of pixels between the distorted image and the
+        # pinhole one.
+        pinhole = eqx.tree_at(lambda c: c.dist, wide.left, jnp.zeros(5))
+        assert np.linalg.norm(uv - np.asarray(pinhole.project(tr.path.centre_mm))) > 30.0
+
+
+def test_twelve_bit_files_clip_the_core(tmp_path):
+    truth = synth.synthesize(tmp_path / "c", seed=3, blur_px=BLUR, bits=12, contrast=300.0)
+    assert (truth["bits"], truth["saturation"]) == (12, 4095)
+    assert truth["background"] == pytest.approx(20 * 4095 / 255)
+    assert json.loads((tmp_path / "c" / "capture.json").read_text())["saturation"] == 4095
+    cap = io.load_capture(tmp_path / "c")  # no warning: the saturation is given
+    assert (cap.bit_depth, cap.saturation) == (16, 4095.0)
+    for side in ("left", "right"):
+        raw = cv2.imread(str(tmp_path / "c" / f"{side}.png"), cv2.IMREAD_UNCHANGED)
+        assert raw.dtype == np.uint16 and int(raw.max()) == 4095
+        assert np.count_nonzero(raw == 4095) >= 100  # the clipped core
+        u, v = truth["targets"][0][f"{side}_px"]
+        assert raw[round(v), round(u)] == 4095
+        assert np.median(raw) == pytest.approx(20 * 4095 / 255, abs=5)
+    synth.synthesize(
+        tmp_path / "n", seed=3, blur_px=BLUR, bits=12, contrast=300.0, saturation=False
+    )
+    assert "saturation" not in json.loads((tmp_path / "n" / "capture.json").read_text())
+    with pytest.warns(UserWarning, match="4095"):
+        io.load_capture(tmp_path / "n")
+
+
+def test_touching_pair_streaks_touch(tmp_path):
+    truth = synth.synthesize(tmp_path / "p", seed=SEED, blur_px=BLUR, pair_mm=12.0)
+    assert truth["pair_mm"] == 12.0
+    a, b = truth["targets"]
+    assert (a["id"], b["id"], a["part"], b["part"]) == (0, 1, 0, 0)
+    assert b["path"]["family"] == "rigid_offset"
+    assert "targets" not in json.loads((tmp_path / "p" / "capture.json").read_text())
+    # The same motion: the same attitude, the second 12 mm away in the dots' plane.
+    for ma, mb in zip(a["moments"], b["moments"], strict=True):
+        np.testing.assert_allclose(ma["r_rad"], mb["r_rad"], atol=1e-12)
+        d = np.subtract(mb["D_mm"], ma["D_mm"])
+        assert np.linalg.norm(d) == pytest.approx(12.0, abs=1e-9)
+        assert abs(d @ _normal(ma["r_rad"])) < 1e-9
+    # The pair that synthesize drew (its scene stream), each streak rendered alone on the
+    # crops render_clean uses (one shape for all: the kernels it compiled).
+    rig = synth.canonical_rig(SEED)
+    rng = np.random.default_rng([synth.scene.SCENE_STREAM, SEED])
+    pair = synth.random_paths(rng, 16, BLUR, rig, pair_mm=12.0)
+    np.testing.assert_allclose(np.asarray(pair[1].D), [m["D_mm"] for m in b["moments"]])
+    size = rig.image_size
+    bbox = {(c, k): synth.path_bbox(rig.cameras[c], pair[k].path) for c in (0, 1) for k in (0, 1)}
+    boxes = {ck: synth.crop_box(bb, size) for ck, bb in bbox.items()}
+    shape = (max(bx[2] for bx in boxes.values()), max(bx[3] for bx in boxes.values()))
+    touching = []
+    for c, cam in enumerate(rig.cameras):
+        canvas = np.zeros((2, size[1], size[0]))
+        for k in (0, 1):
+            u0, v0, w, h = synth.crop_box(bbox[c, k], size, shape)
+            cov = synth.render_path_crop(cam, pair[k].path, u0, v0, w, h)
+            canvas[k, v0 : v0 + h, u0 : u0 + w] = np.asarray(cov)
+        assert float(canvas.sum(0).max()) <= 1.0 + 1e-12  # a pixel sees one marker at a time
+        near_a = cv2.dilate((canvas[0] > 0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        touch = bool(np.any(near_a & (canvas[1] > 0)))  # ≤ 1 px apart (8-neighbours) or overlap
+        if synth.streak_gap_px(cam, pair[0].path, pair[1].path) <= 0.0:  # overlapping streaks
+            assert touch
+        touching.append(touch)
+    assert any(touching), touching

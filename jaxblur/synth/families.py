@@ -366,7 +366,7 @@ class SightlinePath(eqx.Module):
     blur of b px is a depth travel of ≈ b / lateral px-equivalents at the dot (with the
     default lateral = 0.1, 10 px of blur at 1 m and f = 2500 px is ≈ 40 mm in depth, the
     dot's image radius changing by ≈ 4 %). The right camera, 300 mm away, sees the depth
-    travel across its image: a streak ≈ 3× longer there.
+    travel across its image: a streak 2–4× longer there.
     """
 
     centre_mm: Float[Array, "3"]
