@@ -99,7 +99,8 @@ def synthesize(
     where its distortion matters).
 
     `bits` is 8 (uint8 files), 16 or 12 (uint16 files; 12: levels 0–4095, clipped there as
-    a 12-bit sensor clips: with `contrast` ≥ 235 the dot's core saturates). `saturation`:
+    a 12-bit sensor clips: with `contrast` ≥ 255 − `background` the dot's core saturates,
+    the levels being in 8-bit units). `saturation`:
     whether capture.json gives ``"saturation": 2^bits − 1``, the level where the data clip;
     by default (None) for 12 bits only, where the files' own maximum (65535) is not it.
     truth.json then has "saturation" too. "dot" in truth.json is the level before clipping.

@@ -362,11 +362,11 @@ class SightlinePath(eqx.Module):
         r(t) = r_mid + r_rate · τ  (the canonical slow tilt).
 
     Motion along v moves the dot's image in that camera only through its size, so
-    `random_path`'s blur (the centre's image extent) comes from the lateral part alone: a
-    blur of b px is a depth travel of ≈ b / lateral px-equivalents at the dot (with the
-    default lateral = 0.1, 10 px of blur at 1 m and f = 2500 px is ≈ 40 mm in depth, the
-    dot's image radius changing by ≈ 4 %). The right camera, 300 mm away, sees the depth
-    travel across its image: a streak 2–4× longer there.
+    `random_path`'s blur (the centre's image extent) comes from the lateral part alone, and
+    the travel along the line of sight is 1 / lateral times the sideways one: with the
+    default lateral = 0.1, 10 px of blur at 1 m and f = 2500 px is 4 mm sideways and
+    ≈ 40 mm in depth (the dot's image radius changing by ≈ 4 %). The right camera, 300 mm
+    away, sees the depth travel across its image: a streak 2–4× longer there.
     """
 
     centre_mm: Float[Array, "3"]
