@@ -17,7 +17,14 @@ from .fit import FitProblem, FitResult, coverage
 from .render import PSF_RADIUS, Photometry
 from .rotation import euler_to_matrix
 
-__all__ = ["Streak", "model_images", "shot_gain", "streak", "view_angles_deg"]
+__all__ = [
+    "Streak",
+    "model_images",
+    "shot_gain",
+    "streak",
+    "unexplained_light",
+    "view_angles_deg",
+]
 
 
 def model_images(problem: FitProblem, result: FitResult):
@@ -103,6 +110,37 @@ def streak(problem: FitProblem, result: FitResult) -> Streak:
         masked += int(np.sum(dot.astype(bool) & ~keep))
         total += int(dot.sum())
     return Streak(chi2 / n if n else float("nan"), masked / total if total else 0.0)
+
+
+def unexplained_light(problem: FitProblem, result: FitResult) -> float:
+    """The light the fit leaves beside its dot, as a share of the dot's own: in the camera
+    where it is largest, the residual's largest connected region of the dot's polarity
+    outside the model's streak (the residual's 3 × 3 mean above 3 × its σ/3 noise, where
+    the model is within 2 % of the contrast of its background), summed over the region,
+    over the model dot's light Σ |m − b|; 0 where that region's centroid lies on the model's
+    streak (a ring round it: a radius too small, not another dot). A second dot whose
+    streak touches this one (one blob fitted as one dot), or another object in the crop,
+    leaves a large share; a fit in the right basin, noise (≲ 0.05)."""
+    worst = 0.0
+    for c, m, keep in model_images(problem, result):
+        b, a = (float(x) for x in result.photometry[c, :2])
+        sign = 1.0 if a >= 0 else -1.0
+        on = np.abs(m - b) > 0.02 * abs(a)
+        res = sign * (np.asarray(problem.observed[c]) - m) * keep
+        sigma = float(np.asarray(problem.sigma)[c])
+        # The 3 × 3 mean lowers the noise to σ/3: a region above 3 × that is no noise.
+        smooth = cv2.blur(res.astype(np.float64), (3, 3))
+        over = ((smooth > sigma) & ~on).astype(np.uint8)
+        n, labels, stats, centroids = cv2.connectedComponentsWithStats(over, connectivity=8)
+        light = float(np.sum(np.abs(m - b)[keep]))
+        if n <= 1 or not light > 0:
+            continue
+        excess = np.bincount(labels.ravel(), weights=res.ravel(), minlength=n)
+        i = 1 + int(np.argmax(excess[1:]))
+        u, v = (int(round(x)) for x in centroids[i])
+        if not on[min(max(v, 0), on.shape[0] - 1), min(max(u, 0), on.shape[1] - 1)]:
+            worst = max(worst, float(excess[i]) / light)
+    return worst
 
 
 def view_angles_deg(rig: StereoRig, result: FitResult) -> tuple[float, float]:

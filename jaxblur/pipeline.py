@@ -21,12 +21,12 @@ from dataclasses import dataclass
 import jax
 import numpy as np
 
-from .diagnostics import shot_gain, streak, view_angles_deg
+from .diagnostics import shot_gain, streak, unexplained_light, view_angles_deg
 from .fit import FitConfig
 from .io import Capture
 from .prepare import PreparedCapture, prepare_capture
 from .result import FittedTarget, model_name
-from .search import SearchSettings, as_batch, fit_dots, one_by_one
+from .search import SearchSettings, as_batch, one_by_one, search_dots
 
 __all__ = ["Settings", "DotEvent", "fit_capture"]
 
@@ -64,6 +64,15 @@ class Settings:
     edge_on_deg: float = 75.0
     # A dot with more than this share of its streak's pixels masked (clipped) is suspect.
     masked_share: float = 0.5
+    # A dot whose rival fit (`search.Rival`) lies more than `rival_bounds` × its bound away
+    # with an AIC less than `rival_aic` higher is suspect (bound_exceeded): the data do not
+    # decide between the two paths.
+    rival_aic: float = 10.0
+    rival_bounds: float = 3.0
+    # A dot whose fit leaves its streak unexplained (`streak_chi2`) and more than this share
+    # of its light in one residual region (`diagnostics.unexplained_light`) is one blob of
+    # two dots whose streaks touch (or of a dot and another object): skipped, "touching".
+    touching_light: float = 0.25
 
     def __post_init__(self):
         g = self.gain
@@ -105,12 +114,20 @@ def _fit_pass(
         if not fitted:
             on_dot(DotEvent("compiling", 0, n))
         t0 = time.perf_counter()
-        res = fit_dots(prep, ks, run, search)
-        jax.block_until_ready(res)
+        found = search_dots(prep, ks, run, search)
+        jax.block_until_ready([s.result for s in found])
         dt = (time.perf_counter() - t0) / len(ks)
-        for k, r in zip(ks, res, strict=True):
+        for k, s in zip(ks, found, strict=True):
+            r = s.result
             f = FittedTarget(
-                prep.ids[k], prep.targets[k], prep.boxes[k], r, dt, model_name(cfg, r), gain
+                prep.ids[k],
+                prep.targets[k],
+                prep.boxes[k],
+                r,
+                dt,
+                model_name(cfg, r),
+                gain,
+                rival=s.rival,
             )
             fitted.append(f)
             on_dot(DotEvent("fitted", len(fitted), n, f))
@@ -173,12 +190,34 @@ def _verdict(
             "leaves the streak unexplained (another basin, or a model that does not fit this "
             "motion)",
         )
+        extra = unexplained_light(problem, r)
+        if extra > settings.touching_light:
+            warn(
+                "touching",
+                f"one region of the residuals holds {100 * extra:.0f} % as much light as the "
+                "fitted dot: two dots whose streaks touch (or a dot and another object) "
+                "seen as one blob",
+            )
+            failed = True
     angle = max(view_angles_deg(prep.capture.rig, r))
     if angle > settings.edge_on_deg:
         warn(
             "near_edge_on",
             f"the dot's normal is {angle:.0f}° from a camera's line of sight (> "
             f"{settings.edge_on_deg:g}°): near edge-on the model over-covers the dot",
+        )
+    rival, bound_mm = f.rival, float(r.crlb_mm)
+    if (
+        rival is not None
+        and rival.aic_gap < settings.rival_aic
+        and rival.shift_mm > settings.rival_bounds * bound_mm
+    ):
+        warn(
+            "bound_exceeded",
+            f"a fit from another start lies {rival.shift_mm:.3g} mm away "
+            f"({rival.shift_mm / bound_mm:.1f}× crlb_mm) and explains the crops almost as well "
+            f"(AIC {rival.aic_gap:+.1f}): the data do not decide between the two paths, and "
+            "the error can exceed the bound",
         )
     share = fit_of_streak.masked_share
     if share > 0.0:
@@ -187,9 +226,9 @@ def _verdict(
             f"{100 * share:.0f} % of the streak's pixels are masked (clipped at the sensor's "
             "range): they carry no information",
         )
-    suspect = any(w["code"] in ("misfit", "streak_misfit", "near_edge_on") for w in out) or (
-        share > settings.masked_share
-    )
+    suspect = any(
+        w["code"] in ("misfit", "streak_misfit", "near_edge_on", "bound_exceeded") for w in out
+    ) or (share > settings.masked_share)
     return ("failed" if failed else "suspect" if suspect else "good"), out
 
 
@@ -234,7 +273,8 @@ def fit_capture(
     dot's `quality` and `warnings` say whether to trust it: "failed" (not converged, or no
     finite bound), "suspect" (residuals above the noise, `misfit_rms`; an unexplained
     streak, `streak_chi2`; seen nearer edge-on than `edge_on_deg`; more than
-    `masked_share` of the streak masked) or "good". A fit that did not converge, or whose
+    `masked_share` of the streak masked; a rival fit from other starts as good by AIC but
+    beyond `rival_bounds` × the bound, `rival_aic`) or "good". A fit that did not converge, or whose
     residuals exceed the noise, also warns.
     `on_dot(DotEvent)` hears of each dot as it finishes.
     """
@@ -276,4 +316,19 @@ def fit_capture(
             )
             for a, b in zip(fitted, again, strict=True)
         ]
-    return _judge(prep, fitted, settings), prep.skipped
+    judged, skipped = [], list(prep.skipped)
+    for f in _judge(prep, fitted, settings):
+        touching = [w for w in f.warnings if w["code"] == "touching"]
+        if not touching:
+            judged.append(f)
+            continue
+        # Never a merged blob as one dot: listed with the reason instead.
+        where = np.asarray(f.target.left.centroid).tolist()
+        at = np.round(where, 1).tolist()
+        warnings.warn(
+            f"target {f.id} at left {at}: {touching[0]['message']}: skipped", stacklevel=2
+        )
+        skipped.append(
+            {"id": f.id, "reason": "touching", "left_px": where, "detail": touching[0]["message"]}
+        )
+    return judged, skipped

@@ -20,6 +20,7 @@ from .fit import FitConfig, FitResult
 from .io import Capture
 from .prepare import Box
 from .render import moment_times
+from .search import Rival
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -85,6 +86,8 @@ class FittedTarget:
     # warnings ({"code", "message"}); "unjudged" for a fit that was not judged.
     quality: str = "unjudged"
     warnings: list[dict] = dataclasses.field(default_factory=list)
+    # The best fit from the other starts where the search made one (`search.Rival`).
+    rival: Rival | None = None
 
 
 def model_name(config: FitConfig, result: FitResult) -> str:

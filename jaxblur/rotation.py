@@ -9,7 +9,6 @@ starts near).
 """
 
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 __all__ = [
@@ -74,15 +73,17 @@ def matrix_to_euler(R: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3
     return jnp.stack([rx, ry, rz], axis=-1)
 
 
-def normal_to_euler(n: Float[ArrayLike, "*batch 3"]) -> Float[np.ndarray, "*batch 3"]:
-    """Euler angles (rx, ry, 0) whose R(r) e_z is the unit vector along `n` (the dot's
-    normal): R(rx, ry, 0) e_z = (sin ry cos rx, −sin rx, cos ry cos rx). A circle looks the
-    same with its normal flipped; the sign of `n` chosen gives r ≈ 0 for n ≈ +e_z."""
-    n = np.asarray(n, dtype=float)
-    n = n / np.linalg.norm(n, axis=-1, keepdims=True)
-    rx = np.arctan2(-n[..., 1], np.hypot(n[..., 0], n[..., 2]))
-    ry = np.arctan2(n[..., 0], n[..., 2])
-    return np.stack([rx, ry, np.zeros_like(rx)], axis=-1)
+def normal_to_euler(n: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3"]:
+    """Euler angles r = (rx, ry, 0) whose normal R(r) e_z is along n (any length).
+
+    R(rx, ry, 0) e_z = (sin ry cos rx, −sin rx, cos ry cos rx), so rx = atan2(−n_y,
+    hypot(n_x, n_z)) and ry = atan2(n_x, n_z); undefined for n = ±e_y only. A circle looks
+    the same with its normal flipped; the sign of n chosen gives r ≈ 0 for n ≈ +e_z.
+    """
+    n = jnp.asarray(n)
+    rx = jnp.arctan2(-n[..., 1], jnp.hypot(n[..., 0], n[..., 2]))
+    ry = jnp.arctan2(n[..., 0], n[..., 2])
+    return jnp.stack([rx, ry, jnp.zeros_like(rx)], axis=-1)
 
 
 def _theta_terms(theta2):

@@ -43,7 +43,6 @@ from .families import (
     draw_oblique,
     draw_off_path,
     draw_sightline,
-    normal_to_euler,
 )
 from .hifi import add_noise, crop_box, gray_levels, render_capture, render_clean, render_path_crop
 from .placement import (
@@ -102,7 +101,6 @@ __all__ = [
     "place_off_centre",
     "random_pair",
     "streak_gap_px",
-    "normal_to_euler",
     "OffPath",
     "draw_off_path",
     "ObliquePath",

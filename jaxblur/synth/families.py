@@ -29,11 +29,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ..rotation import euler_to_matrix, matrix_to_euler, rodrigues_to_matrix
+from ..rotation import euler_to_matrix, matrix_to_euler, normal_to_euler, rodrigues_to_matrix
 from .scene import BASELINE_MM, HelicalPath, draw_helical
 
 __all__ = [
-    "normal_to_euler",
     "OffPath",
     "draw_off_path",
     "ObliquePath",
@@ -62,19 +61,6 @@ def _f(x) -> Array:
 
 def _unit(v):
     return v / jnp.linalg.norm(v, axis=-1, keepdims=True)
-
-
-def normal_to_euler(n: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3"]:
-    """Euler angles r = (rx, ry, 0) whose normal R(r) e_z is the unit vector n.
-
-    R(rx, ry, 0) e_z = (sin ry cos rx, −sin rx, cos ry cos rx), so rx = atan2(−n_y,
-    hypot(n_x, n_z)) and ry = atan2(n_x, n_z) (as `detect.initial_path` orients its start);
-    undefined for n = ±e_y only.
-    """
-    n = jnp.asarray(n)
-    rx = jnp.arctan2(-n[..., 1], jnp.hypot(n[..., 0], n[..., 2]))
-    ry = jnp.arctan2(n[..., 0], n[..., 2])
-    return jnp.stack([rx, ry, jnp.zeros_like(rx)], axis=-1)
 
 
 def _sight_frame(v):
