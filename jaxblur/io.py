@@ -24,6 +24,7 @@ some tool) carries no invented information and is accepted.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -34,13 +35,16 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
 from jaxtyping import Float
 
-from .camera import StereoRig
+from .formats import problem, value_problem
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .camera import StereoRig
 
 __all__ = [
     "Capture",
@@ -310,6 +314,8 @@ def _read_calibration(
         if np.any(s <= 0) or np.any(s != np.round(s)):
             raise CaptureError(f"{e.where} must be two positive integers [w, h], got {s.tolist()}")
         size, size_path = (int(s[0]), int(s[1])), e.path
+    from .camera import StereoRig  # JAX: `jaxblur export` reads results without it
+
     return StereoRig.from_opencv(K1, D1, K2, D2, R, T, size), size_path
 
 
@@ -367,7 +373,6 @@ def save_calibration(path: str | os.PathLike, rig: StereoRig) -> None:
 
 
 # ---------------------------------------------------------------------------- capture folder
-CHANNELS = ("gray", "red", "green", "blue")
 _BGR_INDEX = {"blue": 0, "green": 1, "red": 2}  # cv2.imread gives colour as B, G, R
 _GRAY_WEIGHTS = np.array([0.114, 0.587, 0.299])  # B, G, R: OpenCV's COLOR_BGR2GRAY
 _PLATEAU_MIN_PIXELS = 20
@@ -498,10 +503,6 @@ def _to_gray(
     return gray
 
 
-def _is_number(x) -> bool:
-    return isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(x)
-
-
 @dataclass(frozen=True)
 class _CaptureJson:
     """capture.json's content, validated (file names as written, relative to the folder)."""
@@ -518,119 +519,53 @@ class _CaptureJson:
     saturation: float | None
 
 
-def _file_name(path: Path, key: str, v: Any) -> str:
-    if not (isinstance(v, str) and v.strip()):
-        raise CaptureError(f"{path}: key `{key}` must be a file name (a string), got {v!r}")
+def _override(where: str, key: str, v: Any) -> Any:
+    """An override of capture.json's `key` (a keyword of `load_capture`), checked against
+    that key's schema."""
+    why = value_problem(v, "capture", key)
+    if why is not None:
+        raise CaptureError(f"{where} {why}")
     return v
-
-
-def _channel(where: str, v: Any) -> str | None:
-    if v is not None and v not in CHANNELS:
-        raise CaptureError(
-            f"{where} must be one of {', '.join(map(json.dumps, CHANNELS))}, got {v!r}"
-        )
-    return v
-
-
-def _saturation(where: str, v: Any) -> float | None:
-    if v is not None and not (_is_number(v) and v > 0):
-        raise CaptureError(f"{where} must be a number > 0 (a level in the file's units), got {v!r}")
-    return None if v is None else float(v)
 
 
 def _parse_capture_json(path: Path, data: Any) -> _CaptureJson:
-    """capture.json's content, validated (the hints' bounds are checked by `_check_hints`)."""
-    if not isinstance(data, dict):
-        raise CaptureError(f"{path}: must hold a JSON object, got {type(data).__name__}")
-    target = data.get("target")
-    if not isinstance(target, dict):
-        raise CaptureError(
-            f"{path}: missing or malformed key `target` (an object), got {_found(target)}"
-        )
-    if target.get("kind") != "dot":
-        raise CaptureError(f'{path}: key `target.kind` must be "dot", got {target.get("kind")!r}')
-    radius = target.get("radius_mm")
-    if not _is_number(radius) or radius <= 0:
-        raise CaptureError(f"{path}: key `target.radius_mm` must be a number > 0, got {radius!r}")
-    polarity = target.get("polarity")
-    if polarity not in ("bright", "dark"):
-        raise CaptureError(
-            f'{path}: key `target.polarity` must be "bright" or "dark", got {polarity!r}'
-        )
-    moments = data.get("moments", 16)
-    if not isinstance(moments, int) or isinstance(moments, bool) or moments < 1:
-        raise CaptureError(f"{path}: key `moments` must be a positive integer, got {moments!r}")
+    """capture.json's content, validated against its schema (jaxblur/schemas/
+    capture.schema.json) and for what a schema does not say: unique hint ids (the hints'
+    bounds are checked by `_check_hints`, which needs the images' size)."""
+    why = problem(data, "capture")
+    if why is not None:
+        raise CaptureError(f"{path}: {why}")
+    target = data["target"]
     hints = hint_ids = None
     if data.get("targets") is not None:
-        targets = data["targets"]
-        if not isinstance(targets, list):
-            raise CaptureError(f"{path}: key `targets` must be a list, got {_found(targets)}")
         hints, hint_ids = [], []
-        for i, t in enumerate(targets):
-            hid = t.get("id", i) if isinstance(t, dict) else i
-            if not (isinstance(hid, str) or _is_number(hid)):
-                raise CaptureError(
-                    f"{path}: key `targets[{i}].id` must be a string or a number, got {hid!r}"
-                )
+        for i, t in enumerate(data["targets"]):
+            hid = t.get("id", i)
             if hid in hint_ids:
                 raise CaptureError(
                     f"{path}: key `targets[{i}].id` = {hid!r} is the id of "
                     f"`targets[{hint_ids.index(hid)}]` too; ids must be unique"
                 )
             hint_ids.append(hid)
-            pair = []
-            for side in ("left_px", "right_px"):
-                uv = t.get(side) if isinstance(t, dict) else None
-                if not (isinstance(uv, list) and len(uv) == 2 and all(map(_is_number, uv))):
-                    raise CaptureError(
-                        f"{path}: key `targets[{i}].{side}` must be [u, v] (finite numbers), "
-                        f"got {uv!r}"
-                    )
-                pair.append((float(uv[0]), float(uv[1])))
-            hints.append(tuple(pair))
-    left = right = None
-    images = data.get("images")
-    if images is not None:
-        if not isinstance(images, dict):
-            raise CaptureError(
-                f'{path}: key `images` must be an object {{"left": ..., "right": ...}}, '
-                f"got {_found(images)}"
-            )
-        for k in images:
-            if k not in ("left", "right"):
-                raise CaptureError(
-                    f"{path}: key `images.{k}` is not one of `images.left`, `images.right`"
-                )
-        if images.get("left") is not None:
-            left = _file_name(path, "images.left", images["left"])
-        if images.get("right") is not None:
-            right = _file_name(path, "images.right", images["right"])
+            hints.append(tuple((float(t[s][0]), float(t[s][1])) for s in ("left_px", "right_px")))
+    images = data.get("images") or {}
     calibration = data.get("calibration")
-    if calibration is not None:
-        if isinstance(calibration, list):
-            if not calibration:
-                raise CaptureError(f"{path}: key `calibration` must not be an empty list")
-            calibration = tuple(
-                _file_name(path, f"calibration[{i}]", c) for i, c in enumerate(calibration)
-            )
-        elif isinstance(calibration, str):
-            calibration = (_file_name(path, "calibration", calibration),)
-        else:
-            raise CaptureError(
-                f"{path}: key `calibration` must be a file name or a list of them, "
-                f"got {_found(calibration)}"
-            )
+    if isinstance(calibration, str):
+        calibration = (calibration,)
+    elif calibration is not None:
+        calibration = tuple(calibration)
+    saturation = data.get("saturation")
     return _CaptureJson(
-        radius_mm=float(radius),
-        polarity=polarity,
-        moments=moments,
+        radius_mm=float(target["radius_mm"]),
+        polarity=target["polarity"],
+        moments=int(data.get("moments", 16)),
         hints=hints,
         hint_ids=hint_ids,
-        left=left,
-        right=right,
+        left=images.get("left"),
+        right=images.get("right"),
         calibration=calibration,
-        channel=_channel(f"{path}: key `channel`", data.get("channel")),
-        saturation=_saturation(f"{path}: key `saturation`", data.get("saturation")),
+        channel=data.get("channel"),
+        saturation=None if saturation is None else float(saturation),
     )
 
 
@@ -698,11 +633,11 @@ def load_capture(
         for side, override, named in (("left", left, spec.left), ("right", right, spec.right))
     )
     if channel is not None:
-        channel = _channel("the `channel` override", channel)
+        channel = _override("the `channel` override", "channel", channel)
     else:
         channel = spec.channel
     if saturation is not None:
-        saturation = _saturation("the `saturation` override", saturation)
+        saturation = float(_override("the `saturation` override", "saturation", saturation))
         sat_where = "the `saturation` override"
     else:
         saturation, sat_where = spec.saturation, f"{cj}: key `saturation`"
@@ -726,7 +661,7 @@ def load_capture(
     gr = _to_gray(rp, raw_r, channel, level, warn)
     size = (gl.shape[1], gl.shape[0])
     if rig.image_size is None:
-        rig = StereoRig(rig.left, rig.right, size)
+        rig = dataclasses.replace(rig, image_size=size)
     elif rig.image_size != size:
         raise CaptureError(
             f"{size_path}: key `image_size` {list(rig.image_size)} disagrees with "
@@ -835,10 +770,10 @@ def write_capture(
         )
     size = (left.shape[1], left.shape[0])
     if rig.image_size is None:
-        rig = StereoRig(rig.left, rig.right, size)
+        rig = dataclasses.replace(rig, image_size=size)
     elif tuple(rig.image_size) != size:
         raise ValueError(f"`rig.image_size` {rig.image_size} disagrees with the images' {size}")
-    spec = _parse_capture_json(folder / "capture.json", capture_json)
+    spec = _parse_capture_json(folder / "capture.json", _jsonable(capture_json))
     _check_hints(folder / "capture.json", spec.hints, size)
     named = {"left": spec.left, "right": spec.right, "calibration": spec.calibration}
     for key, name in named.items():

@@ -1,7 +1,8 @@
 """The output contract: one fitted dot (`FittedTarget`) and the result.json of a capture.
 
-docs/formats.md describes every field of result.json; `result_dict` writes them, and
-`csv_rows` turns a result into the tidy table of `jaxblur export` (one row a dot and moment).
+docs/formats.md describes every field of result.json and jaxblur/schemas/result.schema.json
+is its JSON Schema (`jaxblur.formats`); `result_dict` writes them, and `csv_rows` turns a
+result into the tidy table of `jaxblur export` (one row a dot and moment).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 from . import __version__
 from .detect import Target
 from .fit import FitConfig, FitResult
+from .formats import CSV_COLUMNS, SCHEMA_VERSION
 from .io import Capture
 from .prepare import Box
 from .render import moment_times
@@ -34,7 +36,6 @@ __all__ = [
     "csv_rows",
 ]
 
-SCHEMA_VERSION = "1.0"
 # What the numbers of result.json mean (docs/formats.md, "Conventions").
 CONVENTIONS = {
     "units": {"length": "mm", "angle": "rad", "image": "px", "time": "fraction of the exposure"},
@@ -47,21 +48,6 @@ CONVENTIONS = {
     "direction": "a single blurred pair does not show which way the dot moved: the "
     "moments may be reversed against the truth",
 }
-CSV_COLUMNS = (
-    "id",
-    "moment",
-    "t",
-    "x_mm",
-    "y_mm",
-    "z_mm",
-    "sd_x_mm",
-    "sd_y_mm",
-    "sd_z_mm",
-    "rx_rad",
-    "ry_rad",
-    "rz_rad",
-    "quality",
-)
 
 
 @dataclass

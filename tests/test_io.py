@@ -513,7 +513,7 @@ def test_overrides_relative_to_the_current_directory(folder, tmp_path, monkeypat
         ({"images": {"left": 3}}, "key `images.left` must be a file name"),
         ({"images": {"right": ""}}, "key `images.right` must be a file name"),
         ({"calibration": 3}, "key `calibration` must be a file name or a list"),
-        ({"calibration": []}, "key `calibration` must not be an empty list"),
+        ({"calibration": []}, r"key `calibration` must be .* \(read together, not empty\), got"),
         ({"calibration": ["a.yml", None]}, r"key `calibration\[1\]` must be a file name"),
         ({"channel": "grey"}, "key `channel` must be one of"),
         ({"channel": 1}, "key `channel` must be one of"),
