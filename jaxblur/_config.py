@@ -1,7 +1,9 @@
-"""Numerical configuration applied when jaxblur is imported.
+"""Numerical configuration applied when jaxblur's numerical code is imported.
 
 jaxblur fits sub-pixel geometry (0.01 px is 4 µm at 1 m): float32 loses that in the
-ray–plane intersection, so importing jaxblur turns on ``jax_enable_x64``. Set the
+ray–plane intersection, so importing any module of jaxblur that computes with JAX turns on
+``jax_enable_x64`` (the lowest of them, `rotation`, `autodiff`, `render` and `relax`,
+import this module first; so does ``import jaxblur`` where JAX is already imported). Set the
 environment variable ``JAXBLUR_NO_X64=1`` before importing to leave JAX's setting alone;
 every function then follows the dtype of its inputs.
 

@@ -10,6 +10,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _config  # noqa: F401  (float64 before any array is made)
+
 __all__ = ["is_zero", "instantiate", "all_zero"]
 
 

@@ -11,6 +11,8 @@ starts near).
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
+from . import _config  # noqa: F401  (float64 before any array is made)
+
 __all__ = [
     "euler_to_matrix",
     "matrix_to_euler",

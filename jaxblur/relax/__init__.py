@@ -20,6 +20,7 @@ through the iteration as computed). How a solve stops is in `iteration`, what it
 means in `results`.
 """
 
+from .. import _config  # noqa: F401  (float64 before any array is made)
 from .projection import column_sq_norms, kaczmarz, sirt, sirt_factors
 from .results import RESULTS, RelaxSolution
 from .solvers import SIRT, SOR, SSOR, AbstractRelaxation, GaussSeidel, Jacobi, Kaczmarz

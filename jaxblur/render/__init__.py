@@ -13,6 +13,7 @@ One file per concept:
 - `pmp` — the homography-warp baseline.
 """
 
+from .. import _config  # noqa: F401  (float64 before any array is made)
 from .coverage import intersect_plane, pixel_coverage, sharp_coverage
 from .exposure import moment_times, sample_matrix, substep_poses, substeps_for
 from .pmp import pmp_coordinates, pmp_image
