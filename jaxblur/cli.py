@@ -10,84 +10,126 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
+import threading
 import time
 import warnings
 from pathlib import Path
 
-from .fit import PATH_MODELS
-from .result import CSV_COLUMNS
-from .search import STARTS
+# The parser needs no JAX: these are plain data (`formats`), and the two tuples below are
+# `fit.PATH_MODELS` and the keys of `search.STARTS` (tests/test_cli.py checks that they agree).
+from .formats import CHANNELS, CSV_COLUMNS
+
+PATH_MODELS = ("poly", "spline", "free", "arc")
+STARTS = ("views", "ends", "all")
 
 # Exit status of every subcommand (argparse itself exits 2 on a usage error).
 EXIT_OK, EXIT_NOT_ALL_GOOD, EXIT_USAGE, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3, 4
-EXIT_CODES = (
-    "Exit status: 0 every dot fitted and judged good; 1 results written, but some dot is "
-    "suspect or failed (its warnings say why); 2 usage error; 3 bad input (the file or key "
-    "is named); 4 internal error (one line; the traceback with --debug)."
-)
+EXIT_CODES = """exit status:
+  0  every dot fitted and judged good (the other commands: done)
+  1  results written, but some dot is suspect or failed, or did not converge (a line
+     names each and its warning codes)
+  2  usage error (a flag or value that makes no sense)
+  3  bad input: a file or key of the capture, no dot found or matched, an output path
+     that cannot be written (one line names it; outputs are checked before any fitting)
+  4  internal error (one line; --debug shows the traceback)"""
 logger = logging.getLogger("jaxblur")
 
 
-def _positive_int(text: str) -> int:
+class _Formatter(argparse.RawDescriptionHelpFormatter):
+    """Help as written: the epilog's lines kept, each flag's help with its default."""
+
+    def __init__(self, prog: str) -> None:
+        super().__init__(prog, max_help_position=32)
+
+
+def _number(text: str, *, integer: bool, low: float, strict: bool, what: str):
     try:
-        value = int(text)
+        value = int(text) if integer else float(text)
     except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a positive integer")
+        value = None
+    if value is None or not math.isfinite(value) or value < low or (strict and value == low):
+        raise argparse.ArgumentTypeError(f"{text!r} is not {what}")
     return value
+
+
+def _positive_int(text: str) -> int:
+    return _number(text, integer=True, low=1, strict=False, what="a positive integer")
+
+
+def _count(text: str) -> int:
+    return _number(text, integer=True, low=0, strict=False, what="an integer ≥ 0")
 
 
 def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not value > 0.0:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a positive number")
-    return value
+    return _number(text, integer=False, low=0.0, strict=True, what="a positive number")
+
+
+def _non_negative(text: str) -> float:
+    return _number(text, integer=False, low=0.0, strict=False, what="a number ≥ 0")
 
 
 def _gain(text: str) -> float | str | None:
     if text in ("auto", "none"):
         return None if text == "none" else text
     try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not value >= 0.0:
-        raise argparse.ArgumentTypeError(f"{text!r} is not 'auto', 'none' or a number ≥ 0")
-    return value
+        return _non_negative(text)
+    except argparse.ArgumentTypeError:
+        why = f"{text!r} is not 'auto', 'none' or a number ≥ 0"
+        raise argparse.ArgumentTypeError(why) from None
 
 
 # ----------------------------------------------------------------------------- progress
 class Progress:
-    """A one-line progress display on stderr, fed by `fit_capture`'s `DotEvent`s. On a
-    terminal it redraws its line; into a file or pipe it writes whole lines only."""
+    """`fit_capture`'s `DotEvent`s as a progress display on `stream` (stderr).
+
+    On a terminal: a tqdm bar, which shows the compile phase ("compiling the fit for
+    64×64 crops …") with its clock running, then one step per dot. Into a file or a pipe
+    (tqdm's ``disable=None``): one plain line per event and no carriage return.
+    """
 
     def __init__(self, label: str, enabled: bool = True, stream=None):
         self.label, self.enabled = label, enabled
         self.stream = sys.stderr if stream is None else stream
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self.t0 = time.perf_counter()
-        self.open = False
+        self.bar = None
+        self._ticker: threading.Event | None = None
 
-    def _line(self, text: str, final: bool) -> None:
-        if not self.enabled:
-            return
-        if self.tty:
-            end = "\n" if final else ""
-            print(f"\r\033[K{text}", end=end, file=self.stream, flush=True)
-            self.open = not final
-        elif final:
-            print(text, file=self.stream, flush=True)
+    def _line(self, text: str) -> None:
+        if self.enabled:
+            print(f"{self.label}: {text}", file=self.stream, flush=True)
+
+    def _open(self, total: int, status: str) -> None:
+        from tqdm import tqdm
+
+        self.close()
+        self.bar = tqdm(
+            total=total, desc=self.label, unit="dot", file=self.stream, disable=None, leave=True
+        )
+        self.bar.set_postfix_str(status)
+        # tqdm redraws on updates only: keep its clock running through a long compilation.
+        stop = self._ticker = threading.Event()
+        bar = self.bar
+
+        def tick() -> None:
+            while not stop.wait(0.5):
+                bar.refresh()
+
+        threading.Thread(target=tick, daemon=True).start()
 
     def __call__(self, event) -> None:
-        el = time.perf_counter() - self.t0
+        if not self.enabled:
+            return
         if event.stage == "compiling":
-            text = f"{self.label}: 0/{event.total} (the first dot's fit compiles) {el:6.1f}s"
-            self._line(text, False)
+            size = getattr(event, "crop_px", None)  # (w, h) where the event gives it
+            crops = f" for {size[0]}×{size[1]} crops" if size else ""
+            status = f"compiling the fit{crops} (the first dot; the others reuse it) …"
+            if self.tty:
+                self._open(event.total, status)
+            else:
+                self._line(f"0/{event.total} dots, {status}")
         elif event.stage == "refit":
             self.close()  # the note itself goes through the "jaxblur" logger
         else:
@@ -97,83 +139,116 @@ class Progress:
                 f"dot {f.id}: {f.model}, {int(r.steps)} steps"
                 f"{'' if bool(r.converged) else ', NOT converged'}"
             )
-            width = 24
-            done = int(width * event.done / max(event.total, 1))
-            bar = "#" * done + "." * (width - done)
-            text = f"{self.label} [{bar}] {event.done}/{event.total} {el:6.1f}s {note}"
-            self._line(text, event.done == event.total or not self.tty)
+            if self.tty:
+                if self.bar is None:
+                    self._open(event.total, "")
+                self.bar.set_postfix_str(note, refresh=False)
+                self.bar.update(event.done - self.bar.n)
+                if event.done >= event.total:
+                    self.close()
+            else:
+                el = time.perf_counter() - self.t0
+                self._line(f"{event.done}/{event.total} dots, {el:.1f} s, {note}")
 
     def close(self) -> None:
-        if self.enabled and self.tty and self.open:
-            print(file=self.stream)
-            self.open = False
+        if self._ticker is not None:
+            self._ticker.set()
+            self._ticker = None
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
 
 
 # ----------------------------------------------------------------------------- fit
 def _add_fit_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
-        "--moments", type=_positive_int, default=None, help="moments N (default: capture.json's)"
+        "--moments",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="moments N of each path (default: capture.json's, else 16)",
     )
     p.add_argument(
         "--path",
         default="poly",
         choices=PATH_MODELS,
-        help="path model (default poly: the degree chosen per dot by AIC, then the arc, kept "
+        help="path model (default: poly, the degree chosen per dot by AIC, then the arc, kept "
         "unless a polynomial's AIC is lower by more than --arc-margin)",
     )
     p.add_argument(
-        "--solver", default="optimistix", choices=("optimistix", "jaxopt"), help="LM solver"
+        "--solver",
+        default="optimistix",
+        choices=("optimistix", "jaxopt"),
+        help="the Levenberg–Marquardt solver (default: %(default)s)",
     )
     p.add_argument(
-        "--max-steps", type=_positive_int, default=100, help="LM step limit (default 100)"
+        "--max-steps",
+        type=_positive_int,
+        default=100,
+        metavar="N",
+        help="LM step limit per stage (default: %(default)s)",
     )
     p.add_argument(
         "--psf",
         default="auto",
         choices=("auto", "fit", "none"),
-        help="the optics' blur (PSF variance per camera): auto (default: fitted where the "
-        "AIC says it is there), fit (always), none (a lens known sharp)",
+        help="the optics' blur (PSF variance per camera): auto, fitted where the AIC says it "
+        "is there; fit, always; none, a lens known sharp (default: %(default)s)",
     )
     p.add_argument(
         "--starts",
         default="views",
-        choices=list(STARTS),
-        help="starts per dot: views (default: each view's path, the stereo starts only where "
-        "both fit badly), all (the four starts always), ends (the streak ends alone, fastest)",
+        choices=STARTS,
+        help="starts per dot: views, each view's path and the stereo starts only where both "
+        "fit badly; all, the four starts always; ends, the streak ends alone, fastest "
+        "(default: %(default)s)",
     )
     p.add_argument(
         "--gain",
         type=_gain,
         default="auto",
+        metavar="auto|none|G",
         help="camera gain, gray levels per electron, to weight pixels by shot noise too; "
-        "'auto' (default): estimated from the residuals, used where they show it; "
-        "'none': every pixel at the background's noise",
+        "auto: estimated from the residuals, used where they show it; none: every pixel at "
+        "the background's noise (default: %(default)s)",
     )
     p.add_argument(
         "--arc-margin",
-        type=float,
+        type=_non_negative,
         default=10.0,
-        help="keep the arc unless a polynomial's AIC is lower by more than this (default 10)",
+        metavar="A",
+        help="keep the arc unless a polynomial's AIC is lower by more than this "
+        "(default: %(default)g)",
     )
     p.add_argument(
         "--misfit-rms",
         type=_positive_float,
         default=1.1,
-        help="warn where a fit's residual RMS exceeds this multiple of the noise (default 1.1)",
+        metavar="K",
+        help="a dot whose residual RMS exceeds K × the noise σ is suspect (default: %(default)g)",
     )
     p.add_argument(
-        "--batch", action="store_true", help="fit all dots at once (vmapped, sharded over devices)"
+        "--batch",
+        action="store_true",
+        help="fit all dots at once, vmapped and sharded over the devices (default: one by one)",
     )
     p.add_argument(
         "--workers",
         type=_positive_int,
         default=None,
+        metavar="N",
         help="threads for a dot's starts (default: the usable CPU cores, at most 4)",
     )
-    p.add_argument(
-        "-q", "--quiet", action="store_true", help="no progress display, warnings and errors only"
+    talk = p.add_mutually_exclusive_group()
+    talk.add_argument(
+        "-q",
+        "--quiet",
+        action="store_true",
+        help="no progress display: warnings and errors only (default: progress on stderr)",
     )
-    p.add_argument("-v", "--verbose", action="store_true", help="also debug messages")
+    talk.add_argument(
+        "-v", "--verbose", action="store_true", help="debug messages too (default: off)"
+    )
 
 
 def _settings(args):
@@ -213,12 +288,24 @@ def _fit(capture, settings, args, out=None):
             from .io import write_result
             from .result import result_dict
 
-            fitted = [done[k] for k in sorted(done)]
+            fitted = list(done.values())  # in the order they were fitted
             write_result(out, result_dict(capture, fitted, [], settings, complete=False))
             logger.error("the fit failed: the %d dots fitted so far are in %s", len(done), out)
         raise
     finally:
         progress.close()
+
+
+def _need_matplotlib() -> None:
+    import importlib.util
+
+    if importlib.util.find_spec("matplotlib") is None:
+        from .io import CaptureError
+
+        raise CaptureError(
+            "--plot draws with matplotlib, which is not installed: "
+            "pip install matplotlib (or jaxblur[plot])"
+        )
 
 
 def _run_fit(args) -> int:
@@ -228,7 +315,11 @@ def _run_fit(args) -> int:
     # Every output is checked before any fitting: a late failure must not lose the fit.
     out = check_output_path(args.out or (args.capture / "result.json"), "--out")
     csv_out = None if args.csv is None else check_output_path(args.csv, "--csv")
-    plot_out = None if args.plot is None else check_output_path(args.plot, "--plot")
+    if args.plot:
+        _need_matplotlib()
+        from .plot import figure_paths
+
+        check_output_path(figure_paths(out, [])[0], "--plot")
     capture = load_capture(
         args.capture,
         left=args.left,
@@ -255,11 +346,11 @@ def _run_fit(args) -> int:
     if fitted[0].gain is not None:
         how = "estimated from the residuals" if args.gain == "auto" else "given"
         print(f"pixels weighted by shot noise too: gain {fitted[0].gain:.4g} ({how})")
-    if plot_out is not None:
-        from .plot import plot_fit
+    if args.plot:
+        from .plot import write_figures
 
-        plot_fit(capture, fitted, plot_out)
-        print(f"wrote {plot_out}")
+        paths = write_figures(capture, fitted, out, skipped=skipped)
+        print(f"wrote {paths[0]} and {len(paths) - 1} figure(s) of single dots beside it")
     for f in fitted:
         if f.quality != "good":
             codes = ", ".join(w["code"] for w in f.warnings)
@@ -271,6 +362,7 @@ def _run_fit(args) -> int:
 def _run_export(args) -> int:
     import json
 
+    from .formats import problem
     from .io import CaptureError, check_output_path, write_csv
     from .result import csv_rows
 
@@ -281,10 +373,10 @@ def _run_export(args) -> int:
         raise CaptureError(f"{args.result}: not found") from e
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CaptureError(f"{args.result}: not valid JSON ({e})") from e
-    try:
-        rows = csv_rows(result)
-    except (KeyError, TypeError, ValueError) as e:
-        raise CaptureError(f"{args.result}: not a jaxblur result.json ({e!r} missing)") from e
+    why = problem(result, "result")
+    if why is not None:
+        raise CaptureError(f"{args.result}: not a jaxblur result.json: {why}")
+    rows = csv_rows(result)
     write_csv(out, CSV_COLUMNS, rows)
     print(f"wrote {out}: {len(rows)} rows ({len(result['targets'])} dots)")
     return EXIT_OK
@@ -366,111 +458,222 @@ def _run_synth(args) -> int:
 
 def _add_synth_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("out", metavar="OUT", help="capture folder to write (created)")
-    p.add_argument("--seed", type=int, required=True, help="random seed (rig jitter, paths, noise)")
     p.add_argument(
-        "--blur", type=float, required=True, help="image blur of each dot in the left image (px)"
-    )
-    p.add_argument("--moments", type=_positive_int, default=16, help="moments N (default 16)")
-    p.add_argument("--targets", type=_positive_int, default=1, help="number of dots (default 1)")
-    p.add_argument("--bits", type=int, choices=(8, 16), default=8, help="bit depth (default 8)")
-    p.add_argument(
-        "--polarity", choices=("bright", "dark"), default="bright", help="default bright"
+        "--seed",
+        type=_count,
+        required=True,
+        help="random seed, an integer ≥ 0: rig jitter, paths, noise (required)",
     )
     p.add_argument(
-        "--noise", type=float, default=2.0, help="read noise σ in 8-bit gray levels (default 2)"
+        "--blur",
+        type=_non_negative,
+        required=True,
+        metavar="PX",
+        help="image blur of each dot in the left image, px; 0 for a still dot (required)",
+    )
+    p.add_argument(
+        "--moments",
+        type=_positive_int,
+        default=16,
+        metavar="N",
+        help="moments N (default: %(default)s)",
+    )
+    p.add_argument(
+        "--targets",
+        type=_positive_int,
+        default=1,
+        metavar="K",
+        help="number of dots (default: %(default)s)",
+    )
+    p.add_argument(
+        "--bits", type=int, choices=(8, 16), default=8, help="bit depth (default: %(default)s)"
+    )
+    p.add_argument(
+        "--polarity",
+        choices=("bright", "dark"),
+        default="bright",
+        help="dots brighter or darker than the background (default: %(default)s)",
+    )
+    p.add_argument(
+        "--noise",
+        type=_non_negative,
+        default=2.0,
+        metavar="SIGMA",
+        help="read noise σ in 8-bit gray levels (default: %(default)g)",
     )
     p.add_argument(
         "--psf",
-        type=float,
+        type=_non_negative,
         default=0.0,
-        help="σ (px) of a Gaussian optical blur of the dots (default 0: none)",
+        metavar="SIGMA_PX",
+        help="σ (px) of a Gaussian optical blur of the dots (default: 0, none)",
     )
-    p.add_argument("--hints", action="store_true", help="write per-dot hints in capture.json")
+    p.add_argument(
+        "--hints",
+        action="store_true",
+        help="write per-dot hints in capture.json (default: none, every dot is found)",
+    )
     p.set_defaults(func=_run_synth)
 
 
 # ----------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
+    """The parser of every subcommand. It imports nothing that computes (no JAX, no
+    OpenCV), so ``jaxblur --help`` and usage errors answer at once."""
+    from . import __version__
+
     p = argparse.ArgumentParser(
         prog="jaxblur",
         description="3D intra-frame paths of motion-blurred dots from calibrated stereo pairs.",
         epilog=(
-            "Compiled functions are kept in $JAXBLUR_CACHE_DIR (default "
-            "~/.cache/jaxblur/xla; set it empty for no cache): a second run on crops of "
-            "the same size skips most of the compilation. " + EXIT_CODES
+            "Compiled functions are kept in $JAXBLUR_CACHE_DIR (default ~/.cache/jaxblur/xla;\n"
+            "set it empty for no cache): a second run on crops of the same size skips most\n"
+            "of the compilation.\n\n" + EXIT_CODES
         ),
+        formatter_class=_Formatter,
     )
-    from . import __version__
-
     p.add_argument("--version", action="version", version=f"jaxblur {__version__}")
-    p.add_argument("--debug", action="store_true", help="show the traceback of an internal error")
-    sub = p.add_subparsers(dest="command", required=True)
+    p.add_argument(
+        "--debug",
+        action="store_true",
+        help="show the traceback of an internal error (default: one line)",
+    )
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     synth = sub.add_parser(
-        "synth", help="write a synthetic canonical capture folder with truth.json"
+        "synth",
+        help="write a synthetic canonical capture folder with truth.json",
+        description="Write a synthetic canonical capture folder (docs/results.md) with its "
+        "truth.json.",
+        epilog=EXIT_CODES,
+        formatter_class=_Formatter,
     )
     _add_synth_arguments(synth)
     synth.set_defaults(quiet=False, verbose=False)
-    fit = sub.add_parser("fit", help="fit the paths of a capture folder")
-    fit.add_argument(
-        "capture", type=Path, help="capture folder (calibration.yaml, left/right.png, capture.json)"
+    fit = sub.add_parser(
+        "fit",
+        help="fit the paths of a capture folder",
+        description="Fit the path of every dot of a capture folder (docs/formats.md) and "
+        "write result.json.",
+        epilog=EXIT_CODES,
+        formatter_class=_Formatter,
     )
     fit.add_argument(
-        "--out", type=Path, default=None, help="result.json path (default CAPTURE/result.json)"
+        "capture",
+        type=Path,
+        metavar="CAPTURE",
+        help="capture folder: capture.json, the calibration and the two images",
     )
     fit.add_argument(
-        "--plot", type=Path, default=None, help="write a PNG of observed/rendered/residual crops"
+        "--out",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="the result.json to write (default: CAPTURE/result.json)",
     )
     fit.add_argument(
-        "--csv", type=Path, default=None, help="also write the paths as a CSV table (see export)"
+        "--plot",
+        action="store_true",
+        help="also write figures beside result.json: RESULT_overview.png (every dot) and "
+        "RESULT_dot_ID.png (one per dot: crops, path with uncertainty ellipses, 3-D view; "
+        "needs matplotlib) (default: none)",
     )
     fit.add_argument(
-        "--left", type=Path, default=None, help="the left image (default: capture.json's, left.png)"
+        "--csv",
+        type=Path,
+        default=None,
+        metavar="CSV",
+        help="also write the paths as a CSV table, as `jaxblur export` does (default: none)",
     )
     fit.add_argument(
-        "--right", type=Path, default=None, help="the right image (default: capture.json's)"
+        "--left",
+        type=Path,
+        default=None,
+        metavar="IMG",
+        help="the left image (default: capture.json's images.left, else CAPTURE/left.png)",
+    )
+    fit.add_argument(
+        "--right",
+        type=Path,
+        default=None,
+        metavar="IMG",
+        help="the right image (default: capture.json's images.right, else CAPTURE/right.png)",
     )
     fit.add_argument(
         "--calibration",
         type=Path,
         nargs="+",
         default=None,
-        help="calibration file(s), read together (default: capture.json's, calibration.yaml)",
+        metavar="FILE",
+        help="calibration file(s), read together (default: capture.json's calibration, "
+        "else CAPTURE/calibration.yaml)",
     )
     fit.add_argument(
         "--channel",
-        choices=("gray", "red", "green", "blue"),
+        choices=CHANNELS,
         default=None,
-        help="the channel of colour images (gray: luminance; default: capture.json's)",
+        help="the channel of colour images; gray: the luminance (default: capture.json's)",
     )
     fit.add_argument(
         "--saturation",
         type=_positive_float,
         default=None,
-        help="level (file units) at and above which pixels are masked (default: capture.json's, "
-        "else the file's maximum, 255 or 65535)",
+        metavar="LEVEL",
+        help="level (file units) at and above which pixels are masked (default: "
+        "capture.json's, else the file's maximum, 255 or 65535)",
     )
     _add_fit_options(fit)
     fit.set_defaults(func=_run_fit)
     export = sub.add_parser(
         "export",
         help="a result.json as a CSV table, one row per dot and moment",
-        epilog="Columns: " + ", ".join(CSV_COLUMNS) + ".",
+        description="Write a result.json as a CSV table, one row per dot and moment.",
+        epilog="columns: " + ", ".join(CSV_COLUMNS) + "\n\n" + EXIT_CODES,
+        formatter_class=_Formatter,
     )
-    export.add_argument("result", type=Path, help="a result.json written by jaxblur fit")
-    export.add_argument("--csv", type=Path, required=True, help="the CSV file to write")
+    export.add_argument("result", type=Path, metavar="RESULT", help="a result.json of jaxblur fit")
+    export.add_argument(
+        "--csv", type=Path, required=True, metavar="CSV", help="the CSV file to write (required)"
+    )
     export.set_defaults(func=_run_export, quiet=False, verbose=False)
-    demo = sub.add_parser("demo", help="synthesise the canonical capture and fit it")
-    demo.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    demo.add_argument(
-        "--blur", type=float, default=15.0, help="blur in pixels (3–30 typical; default 15)"
+    demo = sub.add_parser(
+        "demo",
+        help="synthesise the canonical capture and fit it",
+        description="Synthesise the canonical capture in a temporary folder, fit it and "
+        "print each dot's errors against the truth.",
+        epilog=EXIT_CODES,
+        formatter_class=_Formatter,
     )
     demo.add_argument(
-        "--targets", type=_positive_int, default=3, help="dots in the capture (default 3)"
+        "--seed", type=_count, default=0, help="random seed, ≥ 0 (default: %(default)s)"
     )
-    demo.add_argument("--keep", type=Path, default=None, help="keep the capture folder here")
+    demo.add_argument(
+        "--blur",
+        type=_positive_float,
+        default=15.0,
+        metavar="PX",
+        help="blur in pixels, 3–30 typical (default: %(default)g)",
+    )
+    demo.add_argument(
+        "--targets",
+        type=_positive_int,
+        default=3,
+        metavar="K",
+        help="dots in the capture (default: %(default)s)",
+    )
+    demo.add_argument(
+        "--keep",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="keep the capture folder and its result.json here (default: a temporary folder)",
+    )
     _add_fit_options(demo)
     demo.set_defaults(func=_run_demo)
     return p
+
+
+# The commands that compute with JAX (and so load its compiled-function cache).
+_JAX_COMMANDS = ("synth", "fit", "demo")
 
 
 def _one_line(message, category, filename, lineno, line=None) -> str:
@@ -478,8 +681,27 @@ def _one_line(message, category, filename, lineno, line=None) -> str:
     return f"jaxblur: warning: {message}\n"
 
 
+class _LineHandler(logging.StreamHandler):
+    """The "jaxblur" logger's lines on stderr, written past any progress bar (tqdm.write)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            from tqdm import tqdm
+
+            tqdm.write(self.format(record), file=self.stream)
+        except Exception:  # pragma: no cover - as logging.StreamHandler does
+            self.handleError(record)
+
+
+def _show_past_bar(message, category, filename, lineno, file=None, line=None) -> None:
+    """On a terminal, a warning written past any progress bar, which is drawn again below."""
+    from tqdm import tqdm
+
+    tqdm.write(_one_line(message, category, filename, lineno).rstrip("\n"), file=sys.stderr)
+
+
 def _logging(args) -> logging.Handler:
-    handler = logging.StreamHandler(sys.stderr)
+    handler = _LineHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("jaxblur: %(message)s"))
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
     logger.addHandler(handler)
@@ -489,15 +711,20 @@ def _logging(args) -> logging.Handler:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from ._config import enable_compile_cache
     from .io import CaptureError
 
     handler = _logging(args)
     formatwarning, warnings.formatwarning = warnings.formatwarning, _one_line
+    showwarning = warnings.showwarning
+    if getattr(sys.stderr, "isatty", lambda: False)():
+        warnings.showwarning = _show_past_bar
     try:
-        # Each command is a new process that would compile its fit again: keep the compiled
-        # functions on disk (JAXBLUR_CACHE_DIR; empty for none).
-        enable_compile_cache()
+        if args.command in _JAX_COMMANDS:
+            from ._config import enable_compile_cache
+
+            # Each command is a new process that would compile its fit again: keep the
+            # compiled functions on disk (JAXBLUR_CACHE_DIR; empty for none).
+            enable_compile_cache()
         return int(args.func(args) or 0)
     except (CaptureError, FileNotFoundError, ValueError) as e:
         print(f"jaxblur {args.command}: error: {e}", file=sys.stderr)
@@ -516,6 +743,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_INTERNAL
     finally:
         warnings.formatwarning = formatwarning
+        warnings.showwarning = showwarning
         logger.removeHandler(handler)
 
 

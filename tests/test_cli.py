@@ -7,12 +7,15 @@ The capture is the scene of test_fit.py (two dots, 6 px, 8 moments), written by
 
 from __future__ import annotations
 
+import argparse
+import io
 import json
 import os
 import shutil
 import subprocess
 import sys
 import time
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -20,6 +23,7 @@ import pytest
 
 from jaxblur import cli, enable_compile_cache
 from jaxblur.camera import StereoRig
+from jaxblur.formats import problem
 from jaxblur.io import load_calibration, save_calibration
 
 SYNTH_ARGS = ["--seed", "1", "--blur", "6", "--moments", "8", "--targets", "2"]
@@ -33,20 +37,25 @@ def folder(tmp_path_factory):
 
 
 def test_synth_then_fit_writes_the_result(folder, tmp_path, capsys):
-    """`jaxblur fit --csv`: result.json, self-describing (schema, conventions, settings,
-    the calibration's hash, each moment's 3×3 covariance), and the same paths as a CSV
-    table that `jaxblur export` writes again from the JSON; both with a file's usual mode."""
+    """`jaxblur fit --csv --plot`: result.json, self-describing (schema, conventions,
+    settings, the calibration's hash, each moment's 3×3 covariance) and valid against its
+    schema, the same paths as a CSV table that `jaxblur export` writes again from the
+    JSON, all with a file's usual mode, and the figures beside result.json: an overview
+    and one per dot."""
     capsys.readouterr()
     out = tmp_path / "res" / "result.json"
     table = tmp_path / "res" / "paths.csv"
-    argv = ["fit", str(folder), "--out", str(out), "--csv", str(table), "--quiet"]
+    argv = ["fit", str(folder), "--out", str(out), "--csv", str(table), "--plot", "--quiet"]
     assert cli.main(argv) == 0
     printed = capsys.readouterr()
+    figures = [out.parent / f"result_{n}.png" for n in ("overview", "dot_0", "dot_1")]
     assert printed.out.strip().splitlines() == [
         f"wrote {out}: 2 dots fitted (2 converged, 2 good), 0 skipped",
         f"wrote {table}",
+        f"wrote {figures[0]} and 2 figure(s) of single dots beside it",
     ]
     res = json.loads(out.read_text())
+    assert problem(res, "result") is None
     assert res["moments"] == 8 and len(res["targets"]) == 2
     assert all(t["converged"] for t in res["targets"])
     assert res["schema_version"] and res["complete"] is True
@@ -57,8 +66,12 @@ def test_synth_then_fit_writes_the_result(folder, tmp_path, capsys):
     for m in res["targets"][0]["moments"]:
         cov = np.array(m["D_cov_mm2"])
         np.testing.assert_allclose(np.sqrt(np.diag(cov)), m["D_sd_mm"], rtol=1e-9)
-    assert sorted(p.name for p in out.parent.iterdir()) == ["paths.csv", "result.json"]
-    for p in (out, table):
+    assert sorted(p.name for p in out.parent.iterdir()) == sorted(
+        ["paths.csv", "result.json", *(f.name for f in figures)]
+    )
+    for f in figures:
+        assert cv2.imread(str(f)) is not None, f
+    for p in (out, table, *figures):
         assert p.stat().st_mode & 0o777 == 0o666 & ~_umask(), oct(p.stat().st_mode)
     rows = table.read_text().splitlines()
     assert rows[0].split(",") == list(cli.CSV_COLUMNS)
@@ -100,6 +113,188 @@ def test_version_and_usage(capsys):
         cli.main(["fit", "x", "--moments", "0"])
     assert e.value.code == 2
     assert "--moments: '0' is not a positive integer" in capsys.readouterr().err
+
+
+NONSENSE = [
+    (["fit", "x", "--moments", "-3"], "--moments: '-3' is not a positive integer"),
+    (["fit", "x", "--moments", "2.5"], "--moments: '2.5' is not a positive integer"),
+    (["fit", "x", "--saturation", "0"], "--saturation: '0' is not a positive number"),
+    (["fit", "x", "--saturation", "-4095"], "--saturation: '-4095' is not a positive number"),
+    (["fit", "x", "--saturation", "inf"], "--saturation: 'inf' is not a positive number"),
+    (["fit", "x", "--saturation", "nan"], "--saturation: 'nan' is not a positive number"),
+    (["fit", "x", "--max-steps", "0"], "--max-steps: '0' is not a positive integer"),
+    (["fit", "x", "--misfit-rms", "0"], "--misfit-rms: '0' is not a positive number"),
+    (["fit", "x", "--arc-margin", "-1"], "--arc-margin: '-1' is not a number ≥ 0"),
+    (["fit", "x", "--channel", "grey"], "--channel: invalid choice: 'grey'"),
+    (["fit", "x", "--path", "line"], "--path: invalid choice: 'line'"),
+    (["fit", "x", "-q", "-v"], "not allowed with argument"),
+    (["fit", "x", "--plot", "fit.png"], "unrecognized arguments: fit.png"),
+    (["synth", "o", "--seed", "1", "--blur", "-2"], "--blur: '-2' is not a number ≥ 0"),
+    (["synth", "o", "--seed", "-1", "--blur", "6"], "--seed: '-1' is not an integer ≥ 0"),
+    (["synth", "o", "--seed", "1", "--blur", "6", "--noise", "-1"], "--noise: '-1' is not"),
+    (["synth", "o", "--seed", "1", "--blur", "6", "--targets", "0"], "--targets: '0' is not"),
+    (["synth", "o", "--seed", "1", "--blur", "6", "--bits", "12"], "--bits: invalid choice"),
+    (["demo", "--blur", "0"], "--blur: '0' is not a positive number"),
+    (["demo", "--targets", "0"], "--targets: '0' is not a positive integer"),
+]
+
+
+@pytest.mark.parametrize("argv, message", NONSENSE, ids=[" ".join(a) for a, _ in NONSENSE])
+def test_nonsense_is_a_usage_error(argv, message, capsys):
+    """argparse refuses a value that makes no sense, at once, with exit status 2 and the
+    flag named (before anything is read or imported for the work)."""
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        cli.main(argv)
+    assert e.value.code == cli.EXIT_USAGE == 2
+    err = capsys.readouterr().err
+    assert err.startswith("usage: jaxblur") and message in err, err
+
+
+def _parsers():
+    top = cli.build_parser()
+    subs = next(a for a in top._actions if isinstance(a, argparse._SubParsersAction))
+    return {"jaxblur": top, **{f"jaxblur {k}": v for k, v in subs.choices.items()}}
+
+
+@pytest.mark.parametrize("name", ["jaxblur", "jaxblur synth", "jaxblur fit", "jaxblur export"])
+def test_every_flag_has_help_with_its_default_and_exit_codes(name):
+    """Every option of every command has help text saying its default (or that it is
+    required), and each command's --help ends with the exit codes."""
+    parser = _parsers()[name]
+    for action in parser._actions:
+        if not action.option_strings or action.dest in ("help", "version"):
+            continue
+        text = action.help or ""
+        assert "default" in text or "required" in text, (name, action.option_strings, text)
+    text = parser.format_help()
+    codes = text[text.index("exit status:") :]
+    for code in ("0  every dot", "1  results written", "2  usage", "3  bad input", "4  internal"):
+        assert code in codes, (name, codes)
+
+
+def test_the_parser_knows_the_librarys_names():
+    """The parser's copies of the library's choices (it imports no JAX to read them)."""
+    from jaxblur.fit import PATH_MODELS
+    from jaxblur.result import CSV_COLUMNS
+    from jaxblur.search import STARTS
+
+    assert cli.PATH_MODELS == PATH_MODELS
+    assert set(cli.STARTS) == set(STARTS)
+    assert cli.CSV_COLUMNS == CSV_COLUMNS
+
+
+_NO_JAX = """
+import sys
+sys.argv = ["jaxblur", *sys.argv[1:]]
+import jaxblur.cli
+try:
+    jaxblur.cli.main()
+except SystemExit as e:
+    assert e.code == 0, e.code
+heavy = sorted(m for m in ("jax", "jaxlib", "cv2", "matplotlib") if m in sys.modules)
+assert not heavy, heavy
+import jaxblur
+assert jaxblur.__version__ and "jax" not in sys.modules
+jaxblur.Settings  # a public name imports its module, and JAX with float64
+import jax
+assert jax.config.jax_enable_x64
+print("ok")
+"""
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["fit", "--help"], ["export", "--help"]])
+def test_help_imports_no_jax(argv):
+    """`jaxblur --help` (and a command's) imports neither JAX nor OpenCV, so it answers at
+    once; a public name of `jaxblur` imports its module on first use, with float64."""
+    done = subprocess.run(
+        [sys.executable, "-c", _NO_JAX, *argv], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().endswith("ok") and "usage: jaxblur" in done.stdout
+
+
+def test_a_module_turns_on_float64_when_imported():
+    """Any module of jaxblur that computes with JAX turns float64 on when it is imported
+    by itself (here the lowest: rotations, the renderer, the relaxation kernels)."""
+    code = (
+        "import sys; import importlib; importlib.import_module(sys.argv[1]); "
+        "import jax; assert jax.config.jax_enable_x64, sys.argv[1]"
+    )
+    for module in ("jaxblur.rotation", "jaxblur.render.target", "jaxblur.relax.results"):
+        done = subprocess.run(
+            [sys.executable, "-c", code, module], capture_output=True, text=True, timeout=120
+        )
+        assert done.returncode == 0, done.stderr
+
+
+# ---------------------------------------------------------------------------- progress
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def _events(crop_px=None):
+    def fitted(k, converged=True):
+        result = SimpleNamespace(steps=12 + k, converged=converged)
+        return SimpleNamespace(id=k, model="arc", result=result)
+
+    compiling = SimpleNamespace(stage="compiling", done=0, total=3, fitted=None, note="")
+    if crop_px is not None:
+        compiling.crop_px = crop_px
+    return [
+        compiling,
+        *(SimpleNamespace(stage="fitted", done=k + 1, total=3, fitted=fitted(k)) for k in range(2)),
+        SimpleNamespace(stage="fitted", done=3, total=3, fitted=fitted(2, False)),
+        SimpleNamespace(stage="refit", done=0, total=3, fitted=None, note="again"),
+        compiling,
+    ]
+
+
+@pytest.mark.parametrize("crop_px", [None, (64, 64)])
+def test_progress_into_a_file_writes_lines_without_carriage_returns(crop_px):
+    """Progress into a stream that is not a terminal: one plain line per event, the
+    compile phase said as such, and no carriage return."""
+    stream = io.StringIO()
+    progress = cli.Progress("fitting dots", stream=stream)
+    for event in _events(crop_px):
+        progress(event)
+    progress.close()
+    text = stream.getvalue()
+    assert "\r" not in text and "\x1b" not in text
+    lines = text.splitlines()
+    crops = " for 64×64 crops" if crop_px else ""
+    assert lines[0] == (
+        f"fitting dots: 0/3 dots, compiling the fit{crops} (the first dot; the others reuse it) …"
+    )
+    assert lines[1].startswith("fitting dots: 1/3 dots, ") and lines[1].endswith(
+        "dot 0: arc, 12 steps"
+    )
+    assert lines[3].endswith("dot 2: arc, 14 steps, NOT converged")
+    assert len(lines) == 5
+
+
+def test_progress_on_a_terminal_is_a_tqdm_bar_that_shows_the_compile_phase():
+    stream = _Terminal()
+    progress = cli.Progress("fitting dots", stream=stream)
+    events = _events((64, 64))
+    progress(events[0])
+    time.sleep(0.7)  # the clock runs while the first dot compiles
+    assert "compiling the fit for 64×64 crops" in stream.getvalue()
+    assert "0/3" in stream.getvalue()
+    for event in events[1:4]:
+        progress(event)
+    progress.close()
+    text = stream.getvalue()
+    assert "3/3" in text and "NOT converged" in text and "\r" in text
+
+
+def test_quiet_progress_writes_nothing():
+    stream = io.StringIO()
+    progress = cli.Progress("fitting dots", enabled=False, stream=stream)
+    for event in _events():
+        progress(event)
+    assert stream.getvalue() == ""
 
 
 def test_fit_that_does_not_converge_is_not_passed_off(folder, tmp_path, capsys):
@@ -219,9 +414,11 @@ def test_workers_and_gain_are_checked(folder, capsys):
     assert "--gain: '-0.1' is not 'auto', 'none' or a number ≥ 0" in capsys.readouterr().err
 
 
-def test_demo_prints_the_table(capsys):
+def test_demo_prints_the_table(tmp_path, capsys):
     capsys.readouterr()
-    assert cli.main(["demo", "--targets", "1", "--blur", "6", "--moments", "8", "--quiet"]) == 0
+    argv = ["demo", "--targets", "1", "--blur", "6", "--moments", "8", "--quiet"]
+    assert cli.main([*argv, "--keep", str(tmp_path / "demo")]) == 0
+    assert (tmp_path / "demo" / "result.json").is_file()  # checked against its schema
     out = capsys.readouterr().out.splitlines()
     head = next(i for i, line in enumerate(out) if line.split()[:3] == ["dot", "initial", "mm"])
     assert out[head].split() == ["dot", "initial", "mm", "fitted", "mm", "CRLB", "mm"] + [
@@ -303,16 +500,27 @@ def _rig_layout(folder, out, scale: float = 1.0, depth=np.uint8, capture_extra=N
     (out / "capture.json").write_text(json.dumps(cj))
 
 
-def test_a_rigs_own_files_fit_as_the_canonical_layout(folder, tmp_path):
+def test_a_rigs_own_files_fit_as_the_canonical_layout(folder, tmp_path, capsys):
     """Colour TIFFs under cam0/ and cam1/ read through their red channel, OpenCV's
     intrinsics.yml + extrinsics.yml read together without image_size: the same paths as
-    the canonical layout of the same capture (the same pixels and calibration)."""
+    the canonical layout of the same capture (the same pixels and calibration). Its
+    progress, into a stream that is not a terminal, is plain lines: the compile phase,
+    then one line a dot, and no carriage return."""
     rig = tmp_path / "rig"
     _rig_layout(folder, rig)
     ref = tmp_path / "ref.json"
     assert cli.main(["fit", str(folder), "--out", str(ref), "--quiet"]) == 0
     out = tmp_path / "rig.json"
-    assert cli.main(["fit", str(rig), "--out", str(out), "--quiet"]) == 0
+    capsys.readouterr()
+    assert cli.main(["fit", str(rig), "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "\r" not in err
+    progress = [line for line in err.splitlines() if line.startswith("fitting dots: ")]
+    assert progress[0].startswith("fitting dots: 0/2 dots, compiling the fit"), err
+    assert [line.split(",")[0] for line in progress[1:3]] == [
+        "fitting dots: 1/2 dots",
+        "fitting dots: 2/2 dots",
+    ]
     np.testing.assert_allclose(_paths(out), _paths(ref), rtol=0, atol=1e-6)
 
 
