@@ -636,12 +636,25 @@ def plot_overview(
     fig = new_figure(figsize=(10, 6.2 + 0.22 * n))
     ax, tab = fig.subplots(2, 1, height_ratios=(5.0, 0.5 + 0.22 * n))
     img = np.asarray(capture.left, dtype=float)
-    step = max(1, img.shape[1] // 1000)  # a screen's worth of pixels is enough
     h, w = img.shape
+    # A screen's worth of pixels, each the mean of a block (a dot stays visible, the noise
+    # averages down).
+    step = max(1, math.ceil(w / 640))
+    hb, wb = h // step, w // step
+    small = img[: hb * step, : wb * step].reshape(hb, step, wb, step).mean(axis=(1, 3))
+    # The background's noise as one flat level, so that the dots stand out.
+    med = float(np.median(small))
+    noise = 1.4826 * float(np.median(np.abs(small - med)))
+    if capture.polarity == "dark":
+        vmin, vmax = float(small.min()), med - 3 * noise
+    else:
+        vmin, vmax = med + 3 * noise, float(small.max())
     ax.imshow(
-        img[::step, ::step],
+        small,
         cmap="gray",
-        extent=(-0.5, w - 0.5, h - 0.5, -0.5),
+        vmin=vmin,
+        vmax=max(vmax, vmin + 1e-9),
+        extent=(-0.5, wb * step - 0.5, hb * step - 0.5, -0.5),
         interpolation="antialiased",
     )
     for f in fitted:

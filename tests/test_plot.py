@@ -108,7 +108,9 @@ def test_overview_shows_where_the_dots_are(tmp_path):
         )
         for k, (q, w) in enumerate([("good", []), ("suspect", [{"code": "misfit"}])])
     ]
-    capture = SimpleNamespace(left=np.zeros((48, 96)), image_paths=(Path("cam0/f.tiff"),))
+    capture = SimpleNamespace(
+        left=np.zeros((48, 96)), image_paths=(Path("cam0/f.tiff"),), polarity="bright"
+    )
     skipped = [{"id": 2, "reason": "touches_border", "left_px": [90.0, 3.0]}]
     out = tmp_path / "result_overview.png"
     fig = plot.plot_overview(capture, dots, out, skipped=skipped)
