@@ -1,13 +1,17 @@
-"""The notebooks run, on small sizes (JAXBLUR_QUICK=1), in this interpreter's kernel.
+"""The notebooks run, on small sizes (JAXBLUR_QUICK=1), in this interpreter's kernel, and
+are stored executed.
 
 Each notebook in notebooks/ is executed top to bottom with nbclient in a fresh "python3"
-kernel; a cell that raises fails the test with the cell's traceback. The notebooks are
-stored without outputs (they are source, not results), and the kernel must be this
-interpreter (the venv's), or the notebooks would test some other installation.
+kernel; a cell that raises fails the test with the cell's traceback. The kernel must be this
+interpreter (the venv's), or the notebooks would test some other installation. The
+notebooks are stored with their outputs, so that a reader sees the figures without running
+them (experiments/run_notebooks.py executes them in place), and without what changes from
+one run to the next (execution timestamps, versions of the machine that ran them).
 """
 
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 
@@ -19,7 +23,14 @@ pytest.importorskip("ipykernel")
 pytest.importorskip("matplotlib")
 
 NOTEBOOKS = Path(__file__).resolve().parent.parent / "notebooks"
-NAMES = ["01_fit_paths.ipynb", "02_sweep_relaxation.ipynb", "03_gradient_check.ipynb"]
+NAMES = [
+    "01_fit_paths.ipynb",
+    "02_sweep_relaxation.ipynb",
+    "03_gradient_check.ipynb",
+    "04_your_own_rig.ipynb",
+]
+# A code cell that draws: it must have stored an image.
+_PLOTS = re.compile(r"show_crops\(|plot_\w+\(|display\(Image|^fig$", re.MULTILINE)
 TIMEOUT_S = 240  # per cell; a quick notebook takes well under a minute end to end
 
 
@@ -54,20 +65,39 @@ def test_kernel_is_this_interpreter(tmp_path):
     assert Path(printed).resolve() == Path(sys.executable).resolve()
 
 
+def test_every_notebook_is_tested():
+    assert sorted(p.name for p in NOTEBOOKS.glob("*.ipynb")) == NAMES
+
+
 @pytest.mark.parametrize("name", NAMES)
-def test_stored_without_outputs(name):
+def test_stored_with_outputs(name):
+    """Stored executed: every code cell ran (in order) without an error, every cell that
+    draws has its image, and nothing volatile is kept (cell timestamps, the machine's
+    language_info); the metadata says on which sizes it ran."""
     nb = nbformat.read(NOTEBOOKS / name, as_version=4)
     nbformat.validate(nb)
     assert nb.metadata["kernelspec"]["name"] == "python3"
+    assert set(nb.metadata) <= {"kernelspec", "language_info", "jaxblur"}, nb.metadata
+    assert nb.metadata["language_info"] == {"name": "python"}
+    assert nb.metadata["jaxblur"]["sizes"] in ("full", "quick")
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert [c.execution_count for c in code] == list(range(1, len(code) + 1)), name
     for cell in nb.cells:
-        if cell.cell_type == "code":
-            assert cell.outputs == [], f"{name}: a code cell has stored outputs"
-            assert cell.execution_count is None, f"{name}: a code cell has an execution count"
+        assert "execution" not in cell.metadata, f"{name}: a cell keeps its timestamps"
+    for cell in code:
+        kinds = [o["output_type"] for o in cell.outputs]
+        assert "error" not in kinds, f"{name}: a stored cell failed:\n{cell.source}"
+        if _PLOTS.search(cell.source):
+            images = [o for o in cell.outputs if "image/png" in o.get("data", {})]
+            assert images, f"{name}: a cell that draws has no stored image:\n{cell.source}"
 
 
 @pytest.mark.parametrize("name", NAMES)
 def test_notebook_runs(name, tmp_path, monkeypatch):
     monkeypatch.setenv("JAXBLUR_QUICK", "1")
+    # The kernel's temporary folders (and so any result.json it writes) under this test's,
+    # where tests/conftest.py checks results against their schema.
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
     nb = nbformat.read(NOTEBOOKS / name, as_version=4)
     out = _execute(nb, tmp_path)
     # Every code cell ran (nbclient raises CellExecutionError on the first that fails).
