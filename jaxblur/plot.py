@@ -374,7 +374,7 @@ def plot_path(
         i, j = _PLANES[p]
         if truth is not None:
             T = np.asarray(truth, dtype=float) - o
-            ax.plot(T[:, i], T[:, j], "-", color="0.1", lw=0.8, zorder=3)
+            ax.plot(T[:, i], T[:, j], "-", color="0.1", lw=0.7, zorder=6)  # over the fit
         if D0 is not None:
             P0 = np.asarray(D0, dtype=float) - o
             ax.plot(P0[:, i], P0[:, j], "--", color="0.55", lw=1, marker=".", ms=3, zorder=1)
