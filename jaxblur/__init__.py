@@ -125,7 +125,7 @@ __all__ = [
     "write_result",
 ]
 
-if "jax" in sys.modules:  # JAX is loaded anyway: give it float64 now, as the modules would
+if "jax" in sys.modules:  # JAX is loaded already: float64 at once, as the modules would do
     from . import _config  # noqa: F401
 
 
