@@ -62,6 +62,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxblur.detect import DetectionError
 from jaxblur.io import load_capture
 from jaxblur.metrics import path_error
 from jaxblur.pipeline import Settings, fit_capture
@@ -153,7 +154,10 @@ def run_variant(
                 kw["rig"] = kw["rig"](seed)
             truth = synthesize(folder, seed=seed, blur_px=blur, **kw)
             settings = Settings(**FIT_KW.get(name, {}))
-            fitted, skipped = fit_capture(load_capture(folder), settings)
+            try:
+                fitted, skipped = fit_capture(load_capture(folder), settings)
+            except DetectionError as err:  # counted as not found; the other captures go on
+                fitted, skipped = [], [{"reason": "not detected", "detail": str(err)}]
         for sk in skipped:
             detail = f": {sk['detail']}" if sk.get("detail") else ""
             print(

@@ -123,7 +123,7 @@ class Progress:
         if not self.enabled:
             return
         if event.stage == "compiling":
-            size = getattr(event, "crop_px", None)  # (w, h) where the event gives it
+            size = event.crop_px
             crops = f" for {size[0]}×{size[1]} crops" if size else ""
             status = f"compiling the fit{crops} (the first dot; the others reuse it) …"
             if self.tty:

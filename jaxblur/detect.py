@@ -476,20 +476,28 @@ def depths(rig: StereoRig, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(rig.left.depth(X), float), np.asarray(rig.right.depth(X), float)
 
 
-def _size_ratio(rig: StereoRig, bl: Blob, br: Blob, X, radius_mm: float | None) -> float:
-    """Measured / expected apparent radius, averaged over both images (1 for a dot facing the
-    camera). Expected: f · radius_mm / depth."""
-    if radius_mm is None:
-        return float("nan")
+def _size_ratios(rig: StereoRig, bl: Blob, br: Blob, X, radius_mm: float) -> tuple[float, float]:
+    """Measured / expected apparent radius in each image (1 for a dot facing the camera;
+    cos θ for one seen θ from face on, whose image shrinks across its tilt axis).
+    Expected: f · radius_mm / depth."""
     zl, zr = depths(rig, X)
     fl = math.sqrt(float(rig.left.fx) * float(rig.left.fy))
     fr = math.sqrt(float(rig.right.fx) * float(rig.right.fy))
-    return 0.5 * (bl.radius_px / (fl * radius_mm / zl) + br.radius_px / (fr * radius_mm / zr))
+    return float(bl.radius_px / (fl * radius_mm / zl)), float(br.radius_px / (fr * radius_mm / zr))
 
 
-def _candidates(rig, left, right, max_epipolar_px, radius_mm, max_size_ratio):
+def _size_ratio(rig: StereoRig, bl: Blob, br: Blob, X, radius_mm: float | None) -> float:
+    """`_size_ratios` averaged over both images (NaN without a radius)."""
+    if radius_mm is None:
+        return float("nan")
+    return float(np.mean(_size_ratios(rig, bl, br, X, radius_mm)))
+
+
+def _candidates(rig, left, right, max_epipolar_px, radius_mm, max_size_ratio, min_size_ratio):
     """Admissible (i, j) pairs: within the epipolar threshold, in front of both cameras, and
-    (with radius_mm) of an apparent size consistent with the triangulated depth."""
+    (with radius_mm) of an apparent size consistent with the triangulated depth: at most
+    `max_size_ratio` times the expected on average, at least `min_size_ratio` times it in
+    the less foreshortened image."""
     if not left or not right:
         return np.zeros((len(left), len(right))), []
     D = epipolar_distance(
@@ -508,7 +516,8 @@ def _candidates(rig, left, right, max_epipolar_px, radius_mm, max_size_ratio):
             continue
         ratio = _size_ratio(rig, left[i], right[j], X[k], radius_mm)
         if max_size_ratio is not None and radius_mm is not None:
-            if not (1.0 / max_size_ratio <= ratio <= max_size_ratio):
+            widest = max(_size_ratios(rig, left[i], right[j], X[k], radius_mm))
+            if not (widest >= min_size_ratio and ratio <= max_size_ratio):
                 continue
         out.append((float(D[i, j]), int(i), int(j), ratio))
     return D, out
@@ -522,20 +531,26 @@ def match_blobs(
     max_epipolar_px: float = 4.0,
     radius_mm: float | None = None,
     max_size_ratio: float | None = 2.5,
+    min_size_ratio: float = 0.2,
 ) -> list[tuple[int, int, float, bool]]:
     """One-to-one left ↔ right pairs (i, j, epipolar distance px, ambiguous), nearest first.
 
     Greedy on the symmetric epipolar distance of the centroids (`epipolar_distance`) among
     admissible pairs: distance ≤ `max_epipolar_px`, triangulated point in front of both cameras,
-    and, when `radius_mm` is given, an apparent radius within a factor `max_size_ratio` of
-    f · radius_mm / depth (a wrong pair triangulates to a wrong depth; the wide factor allows
-    for tilt and distortion). A pair is `ambiguous` when one of its blobs had another admissible
-    partner: dots on one epipolar line can be told apart only by depth and size.
+    and, when `radius_mm` is given, an apparent radius (`Blob.radius_px`) at most
+    `max_size_ratio` times f · radius_mm / depth on average over the two images, and at
+    least `min_size_ratio` times it in the wider one (a wrong pair triangulates to a wrong
+    depth; the wide factors allow for distortion and for tilt: a dot seen θ from face on
+    measures cos θ across its tilt axis, 0.2 at 78°). A pair is `ambiguous` when one of its
+    blobs had another admissible partner: dots on one epipolar line can be told apart only
+    by depth and size.
 
     The centroid of a streak is the image of the dot's mean position only to first order
     (perspective), which the threshold absorbs.
     """
-    _, cands = _candidates(rig, list(left), list(right), max_epipolar_px, radius_mm, max_size_ratio)
+    _, cands = _candidates(
+        rig, list(left), list(right), max_epipolar_px, radius_mm, max_size_ratio, min_size_ratio
+    )
     n_left = np.bincount([c[1] for c in cands], minlength=len(left)) if cands else []
     n_right = np.bincount([c[2] for c in cands], minlength=len(right)) if cands else []
     used_l, used_r, out = set(), set(), []

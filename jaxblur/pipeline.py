@@ -94,6 +94,8 @@ class DotEvent:
     total: int
     fitted: FittedTarget | None = None
     note: str = ""
+    # The crops' size (width, height in px) that the fit compiles for ("compiling" only).
+    crop_px: tuple[int, int] | None = None
 
 
 def _fit_pass(
@@ -112,7 +114,8 @@ def _fit_pass(
     fitted: list[FittedTarget] = []
     for ks in groups:
         if not fitted:
-            on_dot(DotEvent("compiling", 0, n))
+            w, h = prep.boxes[ks[0]][0][2:4]
+            on_dot(DotEvent("compiling", 0, n, crop_px=(int(w), int(h))))
         t0 = time.perf_counter()
         found = search_dots(prep, ks, run, search)
         jax.block_until_ready([s.result for s in found])

@@ -366,9 +366,10 @@ def test_no_dot_found_names_the_image(run, tmp_path):
 
 def _race_log(prep, sabotage: bool):
     """`fit_dots` on dot 0 with `solve`, logging the problems each race fit started from;
-    with `sabotage`, the view starts' race fits are reported at 10 σ (as if both had gone
-    astray)."""
+    with `sabotage`, the race fits of every start but the two stereo ones are reported at
+    10 σ (as if the view starts had all gone astray)."""
     raced = []
+    stereo = {id(prep.problems[0]), id(prep.alternatives[0])}
 
     def run(ps, plan, best=None):
         best = [None] * len(ps) if best is None else best
@@ -377,26 +378,24 @@ def _race_log(prep, sabotage: bool):
         race = plan.degrees == (2,) and plan.arc is False
         if race and float(ps[0].depth_weight) == 0.0:
             raced.extend(ps)
-            if sabotage and len(raced) <= 2:
+            if sabotage and id(ps[0]) not in stereo:
                 out = [dataclasses.replace(r, residual_rms=10.0 * r.noise_sigma) for r in out]
         return out
 
     (res,) = fit_dots(prep, [0], run)
-    return res, raced
+    return res, raced, stereo
 
 
 def test_stereo_starts_are_raced_only_when_no_view_start_fits(run):
-    """Default starts: the two view starts; the streak-end and constant-depth starts join
-    the race only for a dot whose view starts both fit badly (`SearchSettings.fallback_rms`)."""
+    """Default starts: the view starts (each view's, and the paired one where a view sees
+    the dot obliquely); the streak-end and constant-depth starts join the race only for a
+    dot whose view starts all fit badly (`SearchSettings.fallback_rms`)."""
     _, _, capture, _, _, _ = run
     prep = prepare_capture(capture)
-    res, raced = _race_log(prep, sabotage=False)
-    assert len(raced) == 2 and all(p is not prep.problems[0] for p in raced)
-    res_bad, raced_bad = _race_log(prep, sabotage=True)
-    assert len(raced_bad) == 4
-    # The two stereo starts, in either order (a dot's starts run in threads).
-    stereo = {id(prep.problems[0]), id(prep.alternatives[0])}
-    assert {id(p) for p in raced_bad[2:]} == stereo
+    res, raced, stereo = _race_log(prep, sabotage=False)
+    assert len(raced) >= 2 and not stereo & {id(p) for p in raced}
+    res_bad, raced_bad, _ = _race_log(prep, sabotage=True)
+    assert stereo <= {id(p) for p in raced_bad}
     # Still one finished fit with its uncertainty (the kept fit's, whichever start won).
     assert bool(res_bad.converged) and np.isfinite(float(res_bad.crlb_mm))
     assert np.isfinite(float(res.crlb_mm))

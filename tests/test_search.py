@@ -1,15 +1,21 @@
-"""The search's geometry: the two attitudes a circle's image allows (`mirrored_tilt`),
-checked against OpenCV's ellipse fit of the projected rim."""
+"""The search on oblique dots: the two attitudes a circle's image allows (`mirrored_tilt`),
+checked against OpenCV's ellipse fit of the projected rim, and a dot seen 60° from face on
+that only the pairing of the views' attitudes recovers."""
 
 from __future__ import annotations
 
 import cv2
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxblur import synth
+from jaxblur.diagnostics import view_angles_deg
+from jaxblur.io import load_capture
+from jaxblur.metrics import path_error
+from jaxblur.prepare import prepare_capture
 from jaxblur.rotation import euler_to_matrix, normal_to_euler
-from jaxblur.search import mirrored_tilt
+from jaxblur.search import SearchSettings, mirrored_tilt, one_by_one, search_dots
 
 RADIUS_MM = 5.0
 
@@ -61,3 +67,62 @@ def test_the_mirrored_tilt_draws_the_same_ellipse(theta_deg):
     assert min(abs(ang1 - ang0), 180.0 - abs(ang1 - ang0)) < 0.2
     _, ax2, ang2 = _ellipse(camera, tilt(0.7 + np.pi / 2), D)
     assert min(abs(ang2 - ang0), 180.0 - abs(ang2 - ang0)) > 20.0
+
+
+# A dot 60° from face on as the rig sees it (54° from the left camera's line of sight, 67°
+# from the right's), on a helical arc: the left view's monocular fit ends at the mirrored
+# plane, and a search without the pairing folds the path (docs/design/search.md).
+OBLIQUE_CENTRE_MM = (266.90145751033594, 110.22557698907576, 981.8146600615374)
+OBLIQUE_ARC = {
+    "axis": (0.2729806805560048, -0.7548144548445554, -0.5964366578278845),
+    "e1": (-0.9547979220409656, -0.13675334361245664, -0.2639307694776563),
+    "radius_mm": 2.429284109801725,
+    "phase_rad": 3.5328193511135773,
+    "span_rad": 2.0422308307759978,
+    "pitch_mm": 0.24676274235566412,
+    "drift_mm": (0.0, 0.0, -0.37515593251605384),
+}
+OBLIQUE_AZIMUTH_RAD = 0.6809412564547146
+
+
+def _oblique_shape(rng):
+    f = lambda x: jnp.asarray(x, jnp.float64)  # noqa: E731
+    return synth.ObliquePath(
+        centre_mm=f(np.zeros(3)),
+        eye_mm=f(synth.RIG_EYE_MM),
+        arc=synth.HelicalPath(np.zeros(3), **OBLIQUE_ARC),
+        theta_rad=f(np.radians(60.0)),
+        azimuth_rad=f(OBLIQUE_AZIMUTH_RAD),
+        turn_rad=f(np.zeros(3)),
+    )
+
+
+def test_the_paired_planes_recover_an_oblique_dot_a_single_plane_misses(tmp_path):
+    """The 60° dot above (8 moments, 10 px): with the two planes of each view paired
+    across the views (the default), the path is within 2× its bound (measured 0.012 mm,
+    0.7×); with one plane a view (`twofold_deg` = 90: no pairing, no mirrored starts, no
+    rivals) the same search ends many bounds off (measured 0.86 mm, 12.6×)."""
+    truth = synth.synthesize(
+        tmp_path / "cap",
+        seed=0,
+        blur_px=10.0,
+        moments=8,
+        n_targets=1,
+        draw_shape=_oblique_shape,
+        place=lambda rng, rig: np.asarray(OBLIQUE_CENTRE_MM),
+    )
+    true_D = np.array([m["D_mm"] for m in truth["targets"][0]["moments"]])
+    prep = prepare_capture(load_capture(tmp_path / "cap"))
+    angles = []
+    errors = {}
+    for name, search in (
+        ("single", SearchSettings(twofold_deg=90.0, rival_misfit=np.inf)),
+        ("paired", SearchSettings()),
+    ):
+        (res,) = search_dots(prep, [0], one_by_one(prep.config, search), search)
+        r = res.result
+        errors[name] = path_error(np.asarray(r.D), true_D) / float(r.crlb_mm)
+        angles.append(view_angles_deg(prep.capture.rig, r))
+    assert min(angles[1]) > 50.0 and max(angles[1]) > 65.0, angles
+    assert errors["paired"] <= 2.0, errors
+    assert errors["single"] >= 5.0, errors
