@@ -233,7 +233,8 @@ def summary(rows: list[dict], captures: list[dict] | None = None) -> dict:
     if rows:
         err = np.array([r["error_mm"] for r in rows])
         bound = np.array([r["crlb_mm"] for r in rows])
-        gains = [r["gain"] for r in rows]
+        # The gain each dot's fit used (None: weighted by the background's σ alone).
+        gains = [r["gain"] for r in rows if r["gain"] is not None]
         out = {
             "mean_mm": float(err.mean()),
             "crlb_mm": float(bound.mean()),
@@ -242,7 +243,7 @@ def summary(rows: list[dict], captures: list[dict] | None = None) -> dict:
             "rms_sigma": float(np.mean([r["rms_sigma"] for r in rows])),
             "converged": f"{sum(r['converged'] for r in rows)}/{len(rows)}",
             "dots": len(rows),
-            "gain": None if gains[0] is None else float(np.mean(gains)),
+            "gain": float(np.mean(gains)) if gains else None,
             "psf_var_px2": float(np.mean([r["psf_var_px2"] for r in rows])),
             "good": sum(r["quality"] == "good" for r in rows),
             "suspect": sum(r["quality"] == "suspect" for r in rows),

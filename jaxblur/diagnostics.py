@@ -11,6 +11,7 @@ from typing import NamedTuple
 
 import cv2
 import numpy as np
+from jaxtyping import Float
 
 from .camera import StereoRig
 from .fit import FitProblem, FitResult, coverage
@@ -22,7 +23,9 @@ __all__ = [
     "model_images",
     "shot_gain",
     "streak",
-    "unexplained_light",
+    "Peaks",
+    "dot_radius_px",
+    "light_peaks",
     "view_angles_deg",
 ]
 
@@ -112,35 +115,67 @@ def streak(problem: FitProblem, result: FitResult) -> Streak:
     return Streak(chi2 / n if n else float("nan"), masked / total if total else 0.0)
 
 
-def unexplained_light(problem: FitProblem, result: FitResult) -> float:
-    """The light the fit leaves beside its dot, as a share of the dot's own: in the camera
-    where it is largest, the residual's largest connected region of the dot's polarity
-    outside the model's streak (the residual's 3 × 3 mean above 3 × its σ/3 noise, where
-    the model is within 2 % of the contrast of its background), summed over the region,
-    over the model dot's light Σ |m − b|; 0 where that region's centroid lies on the model's
-    streak (a ring round it: a radius too small, not another dot). A second dot whose
-    streak touches this one (one blob fitted as one dot), or another object in the crop,
-    leaves a large share; a fit in the right basin, noise (≲ 0.05)."""
-    worst = 0.0
-    for c, m, keep in model_images(problem, result):
-        b, a = (float(x) for x in result.photometry[c, :2])
-        sign = 1.0 if a >= 0 else -1.0
-        on = np.abs(m - b) > 0.02 * abs(a)
-        res = sign * (np.asarray(problem.observed[c]) - m) * keep
-        sigma = float(np.asarray(problem.sigma)[c])
-        # The 3 × 3 mean lowers the noise to σ/3: a region above 3 × that is no noise.
-        smooth = cv2.blur(res.astype(np.float64), (3, 3))
-        over = ((smooth > sigma) & ~on).astype(np.uint8)
-        n, labels, stats, centroids = cv2.connectedComponentsWithStats(over, connectivity=8)
-        light = float(np.sum(np.abs(m - b)[keep]))
-        if n <= 1 or not light > 0:
+def dot_radius_px(
+    rig: StereoRig, radius_mm: float, D: Float[np.ndarray, "N 3"]
+) -> tuple[float, float]:
+    """The dot's radius (px) in each camera at the path's mean position: f · radius / depth."""
+    X = np.mean(np.asarray(D, dtype=float), axis=0)
+    out = []
+    for cam in rig.cameras:
+        f = float(np.sqrt(float(cam.fx) * float(cam.fy)))
+        out.append(f * float(radius_mm) / float(cam.depth(X)))
+    return out[0], out[1]
+
+
+class Peaks(NamedTuple):
+    """The two strongest separate maxima of one camera's light (`light_peaks`): how far
+    apart they are (px; 0 where there is one) and how deep the light dips between them
+    (1 − the lowest light on the segment joining them / the lower maximum; 0 where there
+    is one maximum)."""
+
+    separation_px: float
+    dip: float
+
+
+def light_peaks(
+    problem: FitProblem, result: FitResult, radius_px: tuple[float, float]
+) -> list[Peaks]:
+    """Each camera's two strongest separate maxima of its crop's light, smoothed at the
+    dot's scale (`Peaks`; NaN for a camera without weighted pixels).
+
+    The crop less the fit's background, times the dot's polarity, is smoothed by a Gaussian
+    of σ = ρ/2 (`radius_px` ρ: the dot's radius in each camera); its maxima are the pixels
+    that equal the largest value within ρ of them and exceed half the largest overall. Two
+    dots whose streaks touch give two maxima about their spacing apart (≥ 2ρ: the markers do
+    not overlap) with a dip between; one dot gives one, or two at the ends of a streak it
+    dwelt at (a turning point of a vibration), which its fit then explains.
+    """
+    out = []
+    for c in range(2):
+        keep = np.asarray(problem.weight[c]) > 0
+        if not np.any(keep):
+            out.append(Peaks(float("nan"), float("nan")))
             continue
-        excess = np.bincount(labels.ravel(), weights=res.ravel(), minlength=n)
-        i = 1 + int(np.argmax(excess[1:]))
-        u, v = (int(round(x)) for x in centroids[i])
-        if not on[min(max(v, 0), on.shape[0] - 1), min(max(u, 0), on.shape[1] - 1)]:
-            worst = max(worst, float(excess[i]) / light)
-    return worst
+        b, a = (float(x) for x in result.photometry[c, :2])
+        light = (1.0 if a >= 0 else -1.0) * (np.asarray(problem.observed[c], np.float64) - b)
+        rho = max(float(radius_px[c]), 1.0)
+        smooth = cv2.GaussianBlur(light, (0, 0), rho / 2.0)
+        k = 2 * int(np.ceil(rho)) + 1
+        disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+        top = (smooth >= cv2.dilate(smooth, disk)) & (smooth > 0.5 * smooth.max()) & keep
+        v, u = np.nonzero(top)
+        if len(u) < 2:
+            out.append(Peaks(0.0, 0.0))
+            continue
+        order = np.argsort(-smooth[v, u])[:2]
+        (u0, u1), (v0, v1) = u[order], v[order]
+        s = np.linspace(0.0, 1.0, 4 * int(np.hypot(u1 - u0, v1 - v0)) + 2)
+        path = smooth[
+            np.rint(v0 + s * (v1 - v0)).astype(int), np.rint(u0 + s * (u1 - u0)).astype(int)
+        ]
+        lower = min(smooth[v0, u0], smooth[v1, u1])
+        out.append(Peaks(float(np.hypot(u1 - u0, v1 - v0)), float(1.0 - path.min() / lower)))
+    return out
 
 
 def view_angles_deg(rig: StereoRig, result: FitResult) -> tuple[float, float]:

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import jax
 import numpy as np
 
-from .diagnostics import shot_gain, streak, unexplained_light, view_angles_deg
+from .diagnostics import dot_radius_px, light_peaks, shot_gain, streak, view_angles_deg
 from .fit import FitConfig
 from .io import Capture
 from .prepare import PreparedCapture, prepare_capture
@@ -60,8 +60,9 @@ class Settings:
     # A kept fit whose χ² per streak pixel exceeds this is suspect (streak_misfit).
     streak_chi2: float = 1.3
     # A dot whose normal is further than this (degrees) from a camera's line of sight is
-    # suspect (near_edge_on): near edge-on the model over-covers the sliver the dot becomes.
-    edge_on_deg: float = 75.0
+    # suspect (near_edge_on): near edge-on the model over-covers the sliver the dot becomes
+    # (1 % of its light at 85°; fits measured at the bound with one camera at 80–84°).
+    edge_on_deg: float = 85.0
     # A dot with more than this share of its streak's pixels masked (clipped) is suspect.
     masked_share: float = 0.5
     # A dot whose rival fit (`search.Rival`) lies more than `rival_bounds` × its bound away
@@ -69,10 +70,12 @@ class Settings:
     # decide between the two paths.
     rival_aic: float = 10.0
     rival_bounds: float = 3.0
-    # A dot whose fit leaves its streak unexplained (`streak_chi2`) and more than this share
-    # of its light in one residual region (`diagnostics.unexplained_light`) is one blob of
-    # two dots whose streaks touch (or of a dot and another object): skipped, "touching".
-    touching_light: float = 0.25
+    # A dot whose fit leaves its streak unexplained (`streak_chi2`) and whose light has two
+    # maxima at least `touching_spacing` dot radii apart with a dip deeper than
+    # `touching_dip` between (`diagnostics.light_peaks`) is one blob of two dots whose
+    # streaks touch (or of a dot and another object): skipped, "touching".
+    touching_spacing: float = 1.5
+    touching_dip: float = 0.15
 
     def __post_init__(self):
         g = self.gain
@@ -193,14 +196,22 @@ def _verdict(
             "leaves the streak unexplained (another basin, or a model that does not fit this "
             "motion)",
         )
-        extra = unexplained_light(problem, r)
-        if extra > settings.touching_light:
-            warn(
-                "touching",
-                f"one region of the residuals holds {100 * extra:.0f} % as much light as the "
-                "fitted dot: two dots whose streaks touch (or a dot and another object) "
-                "seen as one blob",
-            )
+        rho = dot_radius_px(prep.capture.rig, prep.capture.radius_mm, np.asarray(r.D))
+        for c, pk in enumerate(light_peaks(problem, r, rho)):
+            if (
+                pk.separation_px >= settings.touching_spacing * rho[c]
+                and pk.dip > settings.touching_dip
+            ):
+                sep = pk.separation_px
+                warn(
+                    "touching",
+                    f"the {('left', 'right')[c]} crop's light has two maxima {sep:.0f} px apart "
+                    f"({sep / rho[c]:.1f} dot radii) with a {100 * pk.dip:.0f} % dip between, "
+                    "which one dot's fit does not explain: two dots whose streaks touch (or a "
+                    "dot and another object) seen as one blob",
+                )
+                break
+        if any(w["code"] == "touching" for w in out):
             failed = True
     angle = max(view_angles_deg(prep.capture.rig, r))
     if angle > settings.edge_on_deg:
@@ -243,6 +254,8 @@ def _judge(prep: PreparedCapture, fitted: list[FittedTarget], settings: Settings
         quality, notes = _verdict(prep, f, problem, settings)
         judged.append(dataclasses.replace(f, quality=quality, warnings=notes))
         codes = {w["code"]: w["message"] for w in notes}
+        if "touching" in codes:
+            continue  # not a dot: `fit_capture` skips it with its own warning
         if "not_converged" in codes:
             warnings.warn(
                 f"target {f.id}: {codes['not_converged']}; written with converged=false",

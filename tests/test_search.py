@@ -1,6 +1,7 @@
 """The search on oblique dots: the two attitudes a circle's image allows (`mirrored_tilt`),
 checked against OpenCV's ellipse fit of the projected rim, and a dot seen 60° from face on
-that only the pairing of the views' attitudes recovers."""
+that only the pairing of the views' attitudes recovers; a pair of dots whose streaks touch is
+never returned as one dot."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from jaxblur import synth
 from jaxblur.diagnostics import view_angles_deg
 from jaxblur.io import load_capture
 from jaxblur.metrics import path_error
+from jaxblur.pipeline import Settings, fit_capture
 from jaxblur.prepare import prepare_capture
 from jaxblur.rotation import euler_to_matrix, normal_to_euler
 from jaxblur.search import SearchSettings, mirrored_tilt, one_by_one, search_dots
@@ -126,3 +128,26 @@ def test_the_paired_planes_recover_an_oblique_dot_a_single_plane_misses(tmp_path
     assert min(angles[1]) > 50.0 and max(angles[1]) > 65.0, angles
     assert errors["paired"] <= 2.0, errors
     assert errors["single"] >= 5.0, errors
+
+
+def test_a_touching_pair_is_never_returned_as_one_dot(tmp_path):
+    """Two 5 mm dots 12 mm apart on one part, moving together, whose streaks touch (8
+    moments, 10 px; `synth.synthesize(pair_mm=)`): detected as one blob, the pair is
+    skipped as "touching" (measured: two maxima of its light 2.3–2.4 dot radii apart with
+    a 35 % dip between, in each camera, that the one-dot fit, 6.9 mm off its nearer dot,
+    does not explain), and no fitted dot is nearer to the pair's mean path than to either
+    dot's."""
+    truth = synth.synthesize(tmp_path / "cap", seed=0, blur_px=10.0, moments=8, pair_mm=12.0)
+    paths = [np.array([m["D_mm"] for m in t["moments"]]) for t in truth["targets"]]
+    assert len(paths) == 2
+    # The verdict reads the crops and the kept fit, whichever search found it: the
+    # streak-end start alone, without rivals, loops or capture-level refits, is enough.
+    search = SearchSettings(starts="ends", rival_misfit=np.inf, loop_misfit=np.inf)
+    settings = Settings(search=search, gain=None, psf_search_var=np.inf)
+    with pytest.warns(UserWarning, match="touch"):
+        fitted, skipped = fit_capture(load_capture(tmp_path / "cap"), settings)
+    mean_path = 0.5 * (paths[0] + paths[1])
+    for f in fitted:
+        D = np.asarray(f.result.D)
+        assert min(path_error(D, p) for p in paths) < path_error(D, mean_path), f.id
+    assert "touching" in {s["reason"] for s in skipped}, skipped
