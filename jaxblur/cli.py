@@ -123,7 +123,7 @@ class Progress:
         if not self.enabled:
             return
         if event.stage == "compiling":
-            size = event.crop_px
+            size = getattr(event, "crop_px", None)  # a DotEvent has it; a caller's may not
             crops = f" for {size[0]}×{size[1]} crops" if size else ""
             status = f"compiling the fit{crops} (the first dot; the others reuse it) …"
             if self.tty:
