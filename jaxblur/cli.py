@@ -28,8 +28,8 @@ STARTS = ("views", "ends", "all")
 EXIT_OK, EXIT_NOT_ALL_GOOD, EXIT_USAGE, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3, 4
 EXIT_CODES = """exit status:
   0  every dot fitted and judged good (the other commands: done)
-  1  results written, but some dot is suspect or failed, or did not converge (a line
-     names each and its warning codes)
+  1  results written, but some dot is suspect or failed, or did not converge, or none
+     could be fitted (a line names each and its warning codes or skip reasons)
   2  usage error (a flag or value that makes no sense)
   3  bad input: a file or key of the capture, no dot found or matched, an output path
      that cannot be written (one line names it; outputs are checked before any fitting)
@@ -330,8 +330,6 @@ def _run_fit(args) -> int:
     )
     settings = _settings(args)
     fitted, skipped = _fit(capture, settings, args, out)
-    if not fitted:
-        raise ValueError(f"{args.capture}: no dot could be fitted ({len(skipped)} skipped)")
     result = result_dict(capture, fitted, skipped, settings)
     write_result(out, result)
     ok = sum(bool(f.result.converged) for f in fitted)
@@ -343,7 +341,7 @@ def _run_fit(args) -> int:
     if csv_out is not None:
         write_csv(csv_out, CSV_COLUMNS, csv_rows(result))
         print(f"wrote {csv_out}")
-    if fitted[0].gain is not None:
+    if fitted and fitted[0].gain is not None:
         how = "estimated from the residuals" if args.gain == "auto" else "given"
         print(f"pixels weighted by shot noise too: gain {fitted[0].gain:.4g} ({how})")
     if args.plot:
@@ -355,6 +353,11 @@ def _run_fit(args) -> int:
         if f.quality != "good":
             codes = ", ".join(w["code"] for w in f.warnings)
             logger.warning("dot %s is %s (%s): see its warnings in %s", f.id, f.quality, codes, out)
+    if not fitted:
+        # Nothing measured (every dot skipped, e.g. touching pairs): the result lists why.
+        reasons = ", ".join(sorted({str(s["reason"]) for s in skipped}))
+        logger.warning("no dot was fitted (skipped: %s): see %s", reasons, out)
+        return EXIT_NOT_ALL_GOOD
     return EXIT_OK if good == len(fitted) else EXIT_NOT_ALL_GOOD
 
 

@@ -488,17 +488,17 @@ def _race(
     prep, ks, run, plan, which, search, workers, best=None, best_problem=None, best_name=None
 ):
     """Race dots `ks` from the starts named in `which` ("ends", "depth", "left", "right",
-    "paired") under `plan` (the lowest degree, or all stages where there is no degree race): the
-    winning fit, problem and start's name of each dot. `best`/`best_problem`/`best_name`:
-    earlier winners to race against (raced first: a later start wins an AIC tie).
+    "paired") under `plan` (the lowest degree, or all stages where there is no degree
+    race): the winning fit, problem and start's name of each dot. `best`, `best_problem`,
+    `best_name`: earlier winners to race against (raced first: a later start wins an AIC
+    tie).
 
     With both view starts, their monocular fits' attitudes are paired across the views
     (`_pair_tilts`): each view start takes its view's candidate of the pair, and, where
     `which` names it and a view is oblique, the "paired" start (the streak-end path at the
-    pair's mean attitude) races too. The
-    monocular fits, then the race fits, of different starts are independent: with
-    `workers` > 1 they run in that many threads (XLA runs a small fit's ops on one core,
-    and releases the GIL)."""
+    pair's mean attitude) races too. The monocular fits, then the race fits, of different
+    starts are independent: with `workers` > 1 they run in that many threads (XLA runs a
+    small fit's ops on one core, and releases the GIL)."""
     first = [prep.problems[k] for k in ks]
     rig = prep.capture.rig
     cfg = prep.config
