@@ -574,3 +574,17 @@ def test_a_wrong_radius_is_suspect_and_exits_1(folder, tmp_path, capsys):
         assert tg["quality"] == "suspect", tg["warnings"]
         assert "misfit" in {w["code"] for w in tg["warnings"]}
     assert "is suspect (misfit" in capsys.readouterr().err
+
+
+def test_a_capture_with_every_dot_skipped_writes_why_and_exits_1(folder, tmp_path, monkeypatch):
+    """Where no dot can be measured (here every blob is a touching pair, as
+    `pipeline.fit_capture` reports it), `jaxblur fit` still writes result.json, with no
+    targets and the skipped dots' reasons, and exits 1 (results written, not all good)."""
+    import jaxblur.pipeline
+
+    reason = {"id": 0, "reason": "touching", "left_px": [900.0, 500.0], "detail": "two maxima"}
+    monkeypatch.setattr(jaxblur.pipeline, "fit_capture", lambda *a, **k: ([], [reason]))
+    out = tmp_path / "none.json"
+    assert cli.main(["fit", str(folder), "--out", str(out), "--quiet"]) == 1
+    res = json.loads(out.read_text())
+    assert res["targets"] == [] and res["skipped"] == [reason]
