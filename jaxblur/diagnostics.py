@@ -1,5 +1,6 @@
 """What a fit says beyond χ²: signal-dependent noise, an unexplained streak, masked pixels
-on the streak, and how obliquely each camera sees the dot.
+on the streak, two maxima of the light where one dot makes one (streaks that touch), and
+how obliquely each camera sees the dot.
 
 The first three compare the observed crops with the model image of a fit (`FitResult`: its
 sub-sample path and photometry, whatever path model it kept) on a problem's crops.
