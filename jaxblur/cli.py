@@ -308,9 +308,130 @@ def _need_matplotlib() -> None:
         )
 
 
+def _frame_progress(enabled: bool, total: int):
+    """A per-frame progress display for `fit_sequence` (tqdm on a terminal, plain lines
+    into a file)."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc="fitting frames", unit="frame", disable=None or not enabled)
+    tty = not bar.disable
+    t0 = time.perf_counter()
+
+    def on_frame(event) -> None:
+        note = (
+            f"frame {event.frame}: {event.stage}"
+            + (f", {event.dots} dots, {event.seconds:.1f} s" if event.stage == "fitted" else "")
+            + (f", {event.compiled} compilations" if event.compiled else "")
+        )
+        if tty:
+            bar.set_postfix_str(note, refresh=False)
+            bar.update(1)
+        elif enabled:
+            el = time.perf_counter() - t0
+            print(f"fitting frames: {event.done}/{total}, {el:.1f} s, {note}", file=sys.stderr)
+
+    return on_frame, bar
+
+
+def _distributed(args) -> tuple[int, int]:
+    """(this process's index, the process count), after `jax.distributed.initialize` where
+    --processes > 1."""
+    if args.processes <= 1:
+        return 0, 1
+    import jax
+
+    jax.distributed.initialize(
+        coordinator_address=args.coordinator,
+        num_processes=args.processes,
+        process_id=args.process_id,
+    )
+    return jax.process_index(), jax.process_count()
+
+
+def _barrier(name: str, count: int) -> None:
+    if count > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def _run_fit_sequence(args) -> int:
+    from .io import CaptureError, load_sequence
+    from .sequence import fit_sequence, link_sequence
+
+    for flag, value in (("--left", args.left), ("--right", args.right), ("--csv", args.csv)):
+        if value is not None:
+            raise CaptureError(
+                f"{flag}: {args.capture} is a sequence (capture.json's `sequence` names the "
+                "frames; its table is DIR/trajectories.csv)"
+            )
+    out_dir = args.out or (args.capture / "results")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise CaptureError(f"{out_dir}: --out of a sequence is a folder, and this is a file")
+    seq = load_sequence(
+        args.capture,
+        calibration=args.calibration,
+        channel=args.channel,
+        saturation=args.saturation,
+    )
+    index, count = _distributed(args)
+    mine = list(seq.frames[index::count])
+    settings = _settings(args)
+    on_frame, bar = _frame_progress(not args.quiet, len(mine))
+    try:
+        run = fit_sequence(
+            seq, out_dir, settings, frames=mine, resume=not args.no_resume, on_frame=on_frame
+        )
+    finally:
+        bar.close()
+    msg = (
+        f"fitted {len(run.fitted)} frames, kept {len(run.resumed)} already fitted, "
+        f"{len(run.skipped)} skipped, {run.seconds:.1f} s, {run.compile_count} compilations"
+    )
+    print(msg if count == 1 else f"process {index}/{count}: {msg}")
+    # Every process writes the frames it was given; the first links them all.
+    if count > 1:
+        skipped_path = out_dir / f".skipped_frames.{index}.json"
+        from .io import write_result
+
+        write_result(skipped_path, {"skipped_frames": run.skipped})
+    _barrier("jaxblur-frames-fitted", count)
+    if index != 0:
+        return EXIT_OK
+    skipped = list(run.skipped)
+    if count > 1:
+        import json
+
+        for i in range(1, count):
+            p = out_dir / f".skipped_frames.{i}.json"
+            skipped += json.loads(p.read_text())["skipped_frames"]
+        for i in range(count):
+            (out_dir / f".skipped_frames.{i}.json").unlink(missing_ok=True)
+    summary = link_sequence(seq, out_dir, skipped_frames=skipped)
+    n_dots, good = summary["dot_frames"], summary["good"]
+    print(
+        f"wrote {out_dir}/: {summary['frames_fitted']} frame files, trajectories.csv of "
+        f"{len(summary['tracks'])} markers ({n_dots} dot-frames, {good} good, "
+        f"{summary['direction_resolved']} with their direction resolved), "
+        f"{summary['frames_skipped']} frames skipped (skipped_frames.json)"
+    )
+    if summary["frames_skipped"]:
+        logger.warning(
+            "%d frames skipped: see %s", summary["frames_skipped"], out_dir / "skipped_frames.json"
+        )
+    return (
+        EXIT_OK
+        if (good == n_dots and not summary["frames_skipped"] and n_dots)
+        else EXIT_NOT_ALL_GOOD
+    )
+
+
 def _run_fit(args) -> int:
-    from .io import check_output_path, load_capture, write_csv, write_result
+    from .io import check_output_path, is_sequence, load_capture, write_csv, write_result
     from .result import csv_rows, result_dict
+
+    if is_sequence(args.capture):
+        return _run_fit_sequence(args)
 
     # Every output is checked before any fitting: a late failure must not lose the fit.
     out = check_output_path(args.out or (args.capture / "result.json"), "--out")
@@ -571,7 +692,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         default=None,
         metavar="FILE",
-        help="the result.json to write (default: CAPTURE/result.json)",
+        help="the result.json to write (default: CAPTURE/result.json); for a sequence, the "
+        "folder of its frame files and trajectories.csv (default: CAPTURE/results)",
     )
     fit.add_argument(
         "--plot",
@@ -623,6 +745,36 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="LEVEL",
         help="level (file units) at and above which pixels are masked (default: "
         "capture.json's, else the file's maximum, 255 or 65535)",
+    )
+    seq = fit.add_argument_group(
+        "sequences", "for a capture.json with a `sequence` (--out is then a folder)"
+    )
+    seq.add_argument(
+        "--no-resume",
+        action="store_true",
+        help="fit every frame again (default: keep the frame files of an earlier run with "
+        "the same settings)",
+    )
+    seq.add_argument(
+        "--processes",
+        type=_positive_int,
+        default=1,
+        metavar="P",
+        help="processes sharing the frames, started alike on each host with its own "
+        "--process-id (jax.distributed; default: %(default)s)",
+    )
+    seq.add_argument(
+        "--process-id",
+        type=_count,
+        default=0,
+        metavar="I",
+        help="this process's index, 0 … P − 1 (default: %(default)s)",
+    )
+    seq.add_argument(
+        "--coordinator",
+        default="127.0.0.1:12355",
+        metavar="HOST:PORT",
+        help="the address of process 0, where the processes meet (default: %(default)s)",
     )
     _add_fit_options(fit)
     fit.set_defaults(func=_run_fit)

@@ -220,6 +220,10 @@ class FitResult(eqx.Module):
     D_sub: Float[Array, "M 3"]
     D_cov: Float[Array, "N 3 3"]
     D_sd: Float[Array, "N 3"]
+    # dD/dt at the moments (mm per unit of t, i.e. per exposure; `PathModel.velocities`)
+    # and its standard deviation from the same Fisher covariance as D_sd.
+    V: Float[Array, "N 3"]
+    V_sd: Float[Array, "N 3"]
     crlb_mm: Float[Array, ""]
     photometry: Float[Array, "2 3"]  # per camera: background, contrast, PSF variance (px²)
     # The whitened residuals' RMS × the background σ: the gray-level RMS where every pixel
@@ -542,8 +546,14 @@ def _uncertainty(z, problem: FitProblem, key):
         cD, cr, _ = unpack(zz, problem)
         return problem.path.poses(cD, cr)[1].ravel()
 
+    def velocities(zz):
+        cD, cr, _ = unpack(zz, problem)
+        return problem.path.velocities(cD, cr).ravel()
+
     G = jax.jacfwd(positions)(z)  # exact for the linear models; the arc's linearisation
     cov_D = G @ cov_z @ G.T
+    Gv = jax.jacfwd(velocities)(z)
+    V_sd = jnp.sqrt(jnp.clip(jnp.einsum("ij,jk,ik->i", Gv, cov_z, Gv), 0.0)).reshape(-1, 3)
     n = problem.path.moments
     blocks = cov_D.reshape(n, 3, n, 3)
     D_cov = jnp.stack([blocks[i, :, i, :] for i in range(n)])
@@ -553,7 +563,7 @@ def _uncertainty(z, problem: FitProblem, key):
     L = V * jnp.sqrt(jnp.clip(ev, 0.0))
     e = jax.random.normal(key, (512, 3 * n), dtype=z.dtype) @ L.T
     crlb = jnp.mean(jnp.linalg.norm(e.reshape(512, n, 3), axis=-1))
-    return D_cov, D_sd, crlb, psf_score(J, res, z)
+    return D_cov, D_sd, V_sd, crlb, psf_score(J, res, z)
 
 
 def _image_fit(res, problem: FitProblem):
@@ -588,6 +598,8 @@ def _fit_one(problem: FitProblem, config: FitConfig, stop: Stopping) -> FitResul
         D_sub=D_sub,
         D_cov=jnp.full((n, 3, 3), nan),
         D_sd=jnp.full((n, 3), nan),
+        V=problem.path.velocities(cD, cr),
+        V_sd=jnp.full((n, 3), nan),
         crlb_mm=nan,
         photometry=ph,
         residual_rms=rms,
@@ -617,8 +629,8 @@ def without_offsets(problem: FitProblem) -> FitProblem:
 
 
 def _bound(problem: FitProblem, result: FitResult) -> tuple[FitResult, Array]:
-    D_cov, D_sd, crlb, gain = _uncertainty(result.params, problem, jax.random.PRNGKey(0))
-    return dataclasses.replace(result, D_cov=D_cov, D_sd=D_sd, crlb_mm=crlb), gain
+    D_cov, D_sd, V_sd, crlb, gain = _uncertainty(result.params, problem, jax.random.PRNGKey(0))
+    return dataclasses.replace(result, D_cov=D_cov, D_sd=D_sd, V_sd=V_sd, crlb_mm=crlb), gain
 
 
 _stage_jit = eqx.filter_jit(_fit_one)

@@ -30,6 +30,7 @@ import json
 import math
 import numbers
 import os
+import re
 import tempfile
 import warnings
 from collections.abc import Sequence
@@ -52,6 +53,11 @@ __all__ = [
     "load_calibration",
     "save_calibration",
     "load_capture",
+    "is_sequence",
+    "load_sequence",
+    "SequenceCapture",
+    "SequenceSpec",
+    "FrameError",
     "write_capture",
     "write_result",
     "write_csv",
@@ -517,6 +523,7 @@ class _CaptureJson:
     calibration: tuple[str, ...] | None
     channel: str | None
     saturation: float | None
+    sequence: SequenceSpec | None = None
 
 
 def _override(where: str, key: str, v: Any) -> Any:
@@ -555,6 +562,29 @@ def _parse_capture_json(path: Path, data: Any) -> _CaptureJson:
     elif calibration is not None:
         calibration = tuple(calibration)
     saturation = data.get("saturation")
+    sequence = None
+    if data.get("sequence") is not None:
+        q = data["sequence"]
+        for key in ("images", "targets"):
+            if data.get(key) is not None:
+                raise CaptureError(
+                    f"{path}: keys `sequence` and `{key}` are both given; a sequence names its "
+                    "frames by `sequence.left`/`sequence.right`"
+                    + (" and is fitted without hints" if key == "targets" else "")
+                )
+        sequence = SequenceSpec(
+            left=q["left"],
+            right=q["right"],
+            first=int(q.get("first") or 0),
+            count=None if q.get("count") is None else int(q["count"]),
+            frame_rate_hz=float(q["frame_rate_hz"]),
+            exposure_s=float(q["exposure_s"]),
+        )
+        if sequence.exposure_s > 1.0 / sequence.frame_rate_hz * (1.0 + 1e-9):
+            raise CaptureError(
+                f"{path}: key `sequence.exposure_s` = {sequence.exposure_s:g} s exceeds the "
+                f"frame period 1/`sequence.frame_rate_hz` = {1.0 / sequence.frame_rate_hz:g} s"
+            )
     return _CaptureJson(
         radius_mm=float(target["radius_mm"]),
         polarity=target["polarity"],
@@ -566,6 +596,7 @@ def _parse_capture_json(path: Path, data: Any) -> _CaptureJson:
         calibration=calibration,
         channel=data.get("channel"),
         saturation=None if saturation is None else float(saturation),
+        sequence=sequence,
     )
 
 
@@ -587,6 +618,116 @@ def _rel(path: Path, folder: Path) -> str:
         return str(path)
 
 
+def _read_capture_json(folder: Path) -> tuple[Path, _CaptureJson]:
+    if not folder.is_dir():
+        raise CaptureError(f"{folder}: capture folder not found")
+    cj = folder / "capture.json"
+    if not cj.is_file():
+        raise CaptureError(f"{cj}: not found")
+    try:
+        data = json.loads(cj.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CaptureError(f"{cj}: not valid JSON ({e})") from e
+    return cj, _parse_capture_json(cj, data)
+
+
+def is_sequence(folder: str | os.PathLike) -> bool:
+    """Whether the capture folder's capture.json describes a sequence (`load_sequence`);
+    `CaptureError` for a folder without a valid capture.json."""
+    return _read_capture_json(Path(folder))[1].sequence is not None
+
+
+@dataclass(frozen=True)
+class _Reading:
+    """How a capture's images are read: the settings and overrides common to its frames."""
+
+    folder: Path
+    cj: Path
+    spec: _CaptureJson
+    calibration_paths: tuple[Path, ...]
+    channel: str | None
+    saturation: float | None
+    sat_where: str
+
+
+def _reading(folder: Path, cj: Path, spec: _CaptureJson, calibration, channel, saturation):
+    if calibration is not None:
+        calib_paths = _calibration_paths(calibration)
+    else:
+        names = spec.calibration or (_DEFAULT_FILES["calibration"],)
+        calib_paths = tuple(folder / n for n in names)
+    if channel is not None:
+        channel = _override("the `channel` override", "channel", channel)
+    else:
+        channel = spec.channel
+    if saturation is not None:
+        saturation = float(_override("the `saturation` override", "saturation", saturation))
+        sat_where = "the `saturation` override"
+    else:
+        saturation, sat_where = spec.saturation, f"{cj}: key `saturation`"
+    return _Reading(folder, cj, spec, calib_paths, channel, saturation, sat_where)
+
+
+def _pair(
+    how: _Reading,
+    rig: StereoRig,
+    size_path: Path,
+    raws: tuple[np.ndarray, np.ndarray],
+    names: tuple[Path, Path],
+    warn_plateau: bool = True,
+):
+    """(left, right gray levels, bits, saturation level, rig with image_size) of one pair of
+    raw images, checked against each other and the calibration."""
+    folder = how.folder
+    (raw_l, raw_r), (lp, rp) = raws, names
+    if raw_l.shape[:2] != raw_r.shape[:2] or raw_l.dtype != raw_r.dtype:
+        raise CaptureError(
+            f"{folder}: {_rel(lp, folder)} ({raw_l.shape[1]}×{raw_l.shape[0]}, {raw_l.dtype}) "
+            f"and {_rel(rp, folder)} ({raw_r.shape[1]}×{raw_r.shape[0]}, {raw_r.dtype}) differ"
+        )
+    top = float(np.iinfo(raw_l.dtype).max)
+    bits = 8 if raw_l.dtype == np.uint8 else 16
+    saturation = how.saturation
+    if saturation is not None and saturation > top:
+        raise CaptureError(
+            f"{how.sat_where} = {saturation:g} exceeds the {bits}-bit images' maximum {top:g}"
+        )
+    level = top if saturation is None else saturation
+    warn = saturation is None and warn_plateau
+    gl = _to_gray(lp, raw_l, how.channel, level, warn)
+    gr = _to_gray(rp, raw_r, how.channel, level, warn)
+    size = (gl.shape[1], gl.shape[0])
+    if rig.image_size is None:
+        rig = dataclasses.replace(rig, image_size=size)
+    elif rig.image_size != size:
+        raise CaptureError(
+            f"{size_path}: key `image_size` {list(rig.image_size)} disagrees with "
+            f"{_rel(lp, folder)} and {_rel(rp, folder)}, which are {size[0]}×{size[1]} (w×h)"
+        )
+    return gl, gr, bits, level, rig
+
+
+def _capture(how: _Reading, rig, pair, names: tuple[Path, Path]) -> Capture:
+    gl, gr, bits, level, rig = pair
+    spec = how.spec
+    return Capture(
+        folder=how.folder,
+        rig=rig,
+        left=gl,
+        right=gr,
+        bit_depth=bits,
+        saturation=level,
+        image_paths=names,
+        calibration_paths=how.calibration_paths,
+        channel=how.channel,
+        radius_mm=spec.radius_mm,
+        polarity=spec.polarity,
+        moments=spec.moments,
+        hints=spec.hints,
+        hint_ids=spec.hint_ids,
+    )
+
+
 def load_capture(
     folder: str | os.PathLike,
     *,
@@ -602,7 +743,8 @@ def load_capture(
     relative to the folder; calibration.yaml, left.png and right.png by default), the
     ``"channel"`` of colour images and the ``"saturation"`` level. The keywords override
     capture.json (as `jaxblur fit`'s flags do); their paths are taken as given (relative to
-    the current directory, not the folder).
+    the current directory, not the folder). A folder whose capture.json has a
+    ``"sequence"`` is read by `load_sequence`.
 
     Raises `CaptureError` naming the file (and key) for a missing or malformed file, an
     image that is not 8- or 16-bit, a colour image whose channels differ without a
@@ -612,77 +754,225 @@ def load_capture(
     maximum is a plateau of ≥ 20 pixels below the container's maximum (a sensor's clip).
     """
     folder = Path(folder)
-    if not folder.is_dir():
-        raise CaptureError(f"{folder}: capture folder not found")
-    cj = folder / "capture.json"
-    if not cj.is_file():
-        raise CaptureError(f"{cj}: not found")
-    try:
-        data = json.loads(cj.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise CaptureError(f"{cj}: not valid JSON ({e})") from e
-    spec = _parse_capture_json(cj, data)
-
-    if calibration is not None:
-        calib_paths = _calibration_paths(calibration)
-    else:
-        names = spec.calibration or (_DEFAULT_FILES["calibration"],)
-        calib_paths = tuple(folder / n for n in names)
+    cj, spec = _read_capture_json(folder)
+    if spec.sequence is not None:
+        raise CaptureError(
+            f"{cj}: key `sequence`: this folder is a sequence of frames; read it with "
+            "`jaxblur.io.load_sequence` (`jaxblur fit` does)"
+        )
+    how = _reading(folder, cj, spec, calibration, channel, saturation)
     lp, rp = (
         Path(override) if override is not None else folder / (named or _DEFAULT_FILES[side])
         for side, override, named in (("left", left, spec.left), ("right", right, spec.right))
     )
-    if channel is not None:
-        channel = _override("the `channel` override", "channel", channel)
-    else:
-        channel = spec.channel
-    if saturation is not None:
-        saturation = float(_override("the `saturation` override", "saturation", saturation))
-        sat_where = "the `saturation` override"
-    else:
-        saturation, sat_where = spec.saturation, f"{cj}: key `saturation`"
+    rig, size_path = _read_calibration(how.calibration_paths)
+    pair = _pair(how, rig, size_path, (_read_raw(lp), _read_raw(rp)), (lp, rp))
+    _check_hints(cj, spec.hints, (pair[0].shape[1], pair[0].shape[0]))
+    return _capture(how, rig, pair, (lp, rp))
 
-    rig, size_path = _read_calibration(calib_paths)
-    raw_l, raw_r = _read_raw(lp), _read_raw(rp)
-    if raw_l.shape[:2] != raw_r.shape[:2] or raw_l.dtype != raw_r.dtype:
+
+# ----------------------------------------------------------------------------- sequences
+@dataclass(frozen=True)
+class SequenceSpec:
+    """capture.json's ``"sequence"``: each camera's frames as a printf-style file pattern
+    (``"cam0/frame_%06d.tiff"``, relative to the folder) or one video file, the frames to
+    fit (`first`, `count`: frame numbers, or indices into a video), the frame rate and each
+    frame's exposure."""
+
+    left: str
+    right: str
+    first: int
+    count: int | None
+    frame_rate_hz: float
+    exposure_s: float
+
+
+class FrameError(CaptureError):
+    """One frame of a sequence cannot be read (missing, unreadable, another size): the frame
+    is skipped and the run goes on."""
+
+
+_PATTERN = re.compile(r"%(0?\d*)d")
+
+
+def _frame_source(folder: Path, cj: Path, side: str, text: str):
+    """A camera's frames: a `_Pattern` (a printf-style file pattern) or a `_Video`."""
+    hits = _PATTERN.findall(text)
+    rest = _PATTERN.sub("", text)
+    if len(hits) > 1 or "%" in rest.replace("%%", ""):
         raise CaptureError(
-            f"{folder}: {_rel(lp, folder)} ({raw_l.shape[1]}×{raw_l.shape[0]}, {raw_l.dtype}) "
-            f"and {_rel(rp, folder)} ({raw_r.shape[1]}×{raw_r.shape[0]}, {raw_r.dtype}) differ"
+            f"{cj}: key `sequence.{side}` = {text!r} must hold one frame number as %d or %0Nd "
+            "(e.g. cam0/frame_%06d.tiff), or name a video file"
         )
-    top = float(np.iinfo(raw_l.dtype).max)
-    bits = 8 if raw_l.dtype == np.uint8 else 16
-    if saturation is not None and saturation > top:
-        raise CaptureError(
-            f"{sat_where} = {saturation:g} exceeds the {bits}-bit images' maximum {top:g}"
+    if hits:
+        return _Pattern(folder, text)
+    path = folder / text
+    if not path.is_file():
+        raise CaptureError(f"{cj}: key `sequence.{side}`: {path}: video file not found")
+    return _Video(path)
+
+
+@dataclass(frozen=True)
+class _Pattern:
+    folder: Path
+    pattern: str
+
+    def path(self, frame: int) -> Path:
+        return self.folder / (self.pattern % frame)
+
+    def numbers(self) -> list[int]:
+        """The frame numbers of the files the pattern matches."""
+        glob = _PATTERN.sub("*", self.pattern).replace("%%", "%")
+        rx = re.compile(
+            "^"
+            + "(\\d+)".join(
+                re.escape(p.replace("%%", "%")) for p in _PATTERN.split(self.pattern)[::2]
+            )
+            + "$"
         )
-    level = top if saturation is None else saturation
-    warn = saturation is None
-    gl = _to_gray(lp, raw_l, channel, level, warn)
-    gr = _to_gray(rp, raw_r, channel, level, warn)
-    size = (gl.shape[1], gl.shape[0])
-    if rig.image_size is None:
-        rig = dataclasses.replace(rig, image_size=size)
-    elif rig.image_size != size:
-        raise CaptureError(
-            f"{size_path}: key `image_size` {list(rig.image_size)} disagrees with "
-            f"{_rel(lp, folder)} and {_rel(rp, folder)}, which are {size[0]}×{size[1]} (w×h)"
-        )
-    _check_hints(cj, spec.hints, size)
-    return Capture(
+        found = []
+        for p in self.folder.glob(glob):
+            m = rx.match(p.relative_to(self.folder).as_posix())
+            if m:
+                found.append(int(m.group(1)))
+        return sorted(found)
+
+    def read(self, frame: int) -> tuple[np.ndarray, Path]:
+        path = self.path(frame)
+        try:
+            return _read_raw(path), path
+        except CaptureError as e:
+            raise FrameError(str(e)) from e
+
+
+class _Video:
+    """A video file read through OpenCV, frame by frame (sequential reads stay cheap)."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._cap = None
+        self._next = None
+
+    def _open(self):
+        if self._cap is None:
+            self._cap = cv2.VideoCapture(str(self.path))
+            if not self._cap.isOpened():
+                raise CaptureError(f"{self.path}: OpenCV cannot read this video")
+            self._next = 0
+        return self._cap
+
+    def numbers(self) -> list[int]:
+        n = int(self._open().get(cv2.CAP_PROP_FRAME_COUNT))
+        return list(range(max(n, 0)))
+
+    def read(self, frame: int) -> tuple[np.ndarray, Path]:
+        cap = self._open()
+        if frame != self._next:
+            cap.set(cv2.CAP_PROP_POS_FRAMES, frame)
+        ok, img = cap.read()
+        self._next = frame + 1
+        if not ok or img is None:
+            self._next = None
+            raise FrameError(f"{self.path}: frame {frame} cannot be read")
+        if img.ndim == 3 and img.shape[2] == 3 and np.all(img == img[..., :1]):
+            img = img[..., 0]
+        return img, self.path
+
+
+@dataclass(eq=False)
+class SequenceCapture:
+    """A validated sequence folder: the rig, the target, the frames to fit, and `frame(k)`
+    to read frame k as a `Capture` (one pair at a time: memory does not grow with the
+    frames). `time_s(k)`: the start of frame k's exposure, (k − first) / frame_rate_hz."""
+
+    folder: Path
+    rig: StereoRig
+    spec: SequenceSpec
+    frames: tuple[int, ...]
+    radius_mm: float
+    polarity: str
+    moments: int
+    calibration_paths: tuple[Path, ...]
+    _how: _Reading = dataclasses.field(repr=False)
+    _sources: tuple = dataclasses.field(repr=False)
+    _size_path: Path = dataclasses.field(repr=False)
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return tuple(self.rig.image_size)
+
+    def time_s(self, frame: int) -> float:
+        return (frame - self.spec.first) / self.spec.frame_rate_hz
+
+    def frame(self, k: int) -> Capture:
+        """Frame k's pair; `FrameError` naming the file where it is missing, unreadable, or
+        not the size of the sequence's first frame."""
+        (raw_l, lp), (raw_r, rp) = (src.read(k) for src in self._sources)
+        try:
+            # The plateau warning is for a single pair: frame after frame it would repeat.
+            pair = _pair(self._how, self.rig, self._size_path, (raw_l, raw_r), (lp, rp), False)
+        except CaptureError as e:
+            raise FrameError(f"frame {k}: {e}") from e
+        return _capture(self._how, self.rig, pair, (lp, rp))
+
+
+def load_sequence(
+    folder: str | os.PathLike,
+    *,
+    calibration: str | os.PathLike | Sequence[str | os.PathLike] | None = None,
+    channel: str | None = None,
+    saturation: float | None = None,
+) -> SequenceCapture:
+    """Read and validate a sequence folder: capture.json with a ``"sequence"`` (docs/
+    formats.md) beside the calibration.
+
+    Everything a run needs before its first fit is checked here: `CaptureError` names the
+    key for a frame rate or exposure that is missing or not positive (or an exposure longer
+    than the frame period), a pattern that matches no file of the frames asked for, a
+    video OpenCV cannot open, and the first readable frame must agree with the
+    calibration's image_size. A single missing or unreadable frame is not an error here:
+    `SequenceCapture.frame` raises `FrameError` for it, and a run skips it.
+    """
+    folder = Path(folder)
+    cj, spec = _read_capture_json(folder)
+    seq = spec.sequence
+    if seq is None:
+        raise CaptureError(f"{cj}: has no key `sequence`; read a single pair with load_capture")
+    how = _reading(folder, cj, spec, calibration, channel, saturation)
+    sources = tuple(
+        _frame_source(folder, cj, side, text)
+        for side, text in (("left", seq.left), ("right", seq.right))
+    )
+    found = [set(src.numbers()) for src in sources]
+    if seq.count is not None:
+        frames = tuple(range(seq.first, seq.first + seq.count))
+    else:
+        frames = tuple(sorted(k for k in found[0] | found[1] if k >= seq.first))
+    for side, text, have in zip(("left", "right"), (seq.left, seq.right), found, strict=True):
+        if not have.intersection(frames):
+            span = f"frames {frames[0]}–{frames[-1]}" if frames else f"frames from {seq.first}"
+            raise CaptureError(
+                f"{cj}: key `sequence.{side}` = {text!r} matches no file of {span} in {folder}"
+            )
+    rig, size_path = _read_calibration(how.calibration_paths)
+    # The first pair both cameras have fixes the image size the others must have.
+    first = min(found[0] & found[1] & set(frames), default=None)
+    if first is None:
+        raise CaptureError(f"{cj}: key `sequence`: no frame of {len(frames)} has both images")
+    raws = [src.read(first) for src in sources]
+    pair = _pair(how, rig, size_path, (raws[0][0], raws[1][0]), (raws[0][1], raws[1][1]))
+    return SequenceCapture(
         folder=folder,
-        rig=rig,
-        left=gl,
-        right=gr,
-        bit_depth=bits,
-        saturation=level,
-        image_paths=(lp, rp),
-        calibration_paths=calib_paths,
-        channel=channel,
+        rig=pair[4],
+        spec=seq,
+        frames=frames,
         radius_mm=spec.radius_mm,
         polarity=spec.polarity,
         moments=spec.moments,
-        hints=spec.hints,
-        hint_ids=spec.hint_ids,
+        calibration_paths=how.calibration_paths,
+        _how=how,
+        _sources=sources,
+        _size_path=size_path,
     )
 
 

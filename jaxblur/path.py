@@ -116,6 +116,8 @@ class PathModel(eqx.Module):
     sub_basis_D: Float[Array, "M K"]
     sub_basis_r: Float[Array, "M Kr"]
     sub_rz: Float[Array, "M"]
+    # d(basis_D)/dt at the moments: the velocity of the linear models (`velocities`).
+    dbasis_D: Float[Array, "N K"]
     kind: str = eqx.field(static=True)
 
     @property
@@ -151,6 +153,26 @@ class PathModel(eqx.Module):
         (`render.sample_matrix`), as the renderer does from per-moment poses.
         """
         return self._evaluate(cD, cr, self.sub_basis_D, self.sub_basis_r, self.sub_rz)
+
+    def velocities(self, cD: Float[Array, "K 3"], cr: Float[Array, "Kr 2"]) -> Float[Array, "N 3"]:
+        """dD/dt (mm per unit of t, the exposure) at the moments: the path model's own
+        derivative ("free": the slope of the piecewise-linear path the renderer draws
+        between moments, central where a moment has both neighbours)."""
+        if self.kind != "arc":
+            return self.dbasis_D @ cD
+        x = self.basis_D[:, 1]
+
+        def at(xs):
+            f1, f2 = arc_shapes(x, cD[4, 0], xs)
+            return (
+                self.basis_D[:, :1] * cD[0]
+                + xs[:, None] * cD[1]
+                + f1[:, None] * cD[2]
+                + (f2[:, None] * cD[3])
+            )
+
+        # x = 2t − 1: dD/dt = 2 dD/dx.
+        return 2.0 * jax.jvp(at, (x,), (jnp.ones_like(x),))[1]
 
     def fit_coefficients(self, r: Float[Array, "N 3"], D: Float[Array, "N 3"]):
         """Least-squares coefficients that best reproduce a given per-moment path.
@@ -238,11 +260,15 @@ def make_path_model(
         raise ValueError(f"`path={kind!r}` must be 'poly', 'spline', 'free' or 'arc'")
     if basis_D is None:
         BD, Br, BDs, Brs = np.eye(n), np.eye(n), W, W
+        dBD = np.gradient(np.eye(n), 1.0 / n, axis=0) if n > 1 else np.zeros((1, 1))
     else:
         BD, BDs = basis_D(t), basis_D(ts)
         Br, Brs = _legendre(t, min(tilt_degree, n - 1)), _legendre(ts, min(tilt_degree, n - 1))
+        # A central difference: exact to ~1e-9 relative for these smooth bases.
+        h = 1e-5
+        dBD = (basis_D(t + h) - basis_D(t - h)) / (2.0 * h)
     rz_arr = np.broadcast_to(np.asarray(rz, dtype=float), (n,)).copy()
     f = jnp.result_type(float)
     return PathModel(
-        *(jnp.asarray(x, f) for x in (BD, Br, rz_arr, BDs, Brs, W @ rz_arr)), kind=kind
+        *(jnp.asarray(x, f) for x in (BD, Br, rz_arr, BDs, Brs, W @ rz_arr, dBD)), kind=kind
     )

@@ -24,7 +24,7 @@ import numpy as np
 from .diagnostics import dot_radius_px, light_peaks, shot_gain, streak, view_angles_deg
 from .fit import FitConfig
 from .io import Capture
-from .prepare import PreparedCapture, prepare_capture
+from .prepare import PreparedCapture, Shapes, prepare_capture
 from .result import FittedTarget, model_name
 from .search import SearchSettings, as_batch, one_by_one, search_dots
 
@@ -99,6 +99,8 @@ class DotEvent:
     note: str = ""
     # The crops' size (width, height in px) that the fit compiles for ("compiling" only).
     crop_px: tuple[int, int] | None = None
+    # All the shapes that key the compilation (`prepare.Shapes`; "compiling" only).
+    shapes: Shapes | None = None
 
 
 def _fit_pass(
@@ -118,7 +120,7 @@ def _fit_pass(
     for ks in groups:
         if not fitted:
             w, h = prep.boxes[ks[0]][0][2:4]
-            on_dot(DotEvent("compiling", 0, n, crop_px=(int(w), int(h))))
+            on_dot(DotEvent("compiling", 0, n, crop_px=(int(w), int(h)), shapes=prep.shapes))
         t0 = time.perf_counter()
         found = search_dots(prep, ks, run, search)
         jax.block_until_ready([s.result for s in found])
@@ -274,6 +276,8 @@ def fit_capture(
     capture: Capture,
     settings: Settings | None = None,
     on_dot: Callable[[DotEvent], None] | None = None,
+    *,
+    shapes: Shapes | None = None,
 ) -> tuple[list[FittedTarget], list[dict]]:
     """Detect, match and fit every dot of a capture. Returns (fitted dots, skipped dots
     with their reasons).
@@ -292,13 +296,18 @@ def fit_capture(
     `masked_share` of the streak masked; a rival fit from other starts as good by AIC but
     beyond `rival_bounds` × the bound, `rival_aic`) or "good". A fit that did not converge, or whose
     residuals exceed the noise, also warns.
-    `on_dot(DotEvent)` hears of each dot as it finishes.
+    `on_dot(DotEvent)` hears of each dot as it finishes. `shapes`: fit at least this crop
+    size and these sizes (`prepare.Shapes`; a sequence's frames share one compilation so).
     """
     settings = Settings() if settings is None else settings
     on_dot = on_dot or (lambda event: None)
     auto = settings.gain == "auto"
     prep = prepare_capture(
-        capture, settings.fit, moments=settings.moments, gain=None if auto else settings.gain
+        capture,
+        settings.fit,
+        moments=settings.moments,
+        gain=None if auto else settings.gain,
+        shapes=shapes,
     )
     fitted = _fit_pass(prep, settings, on_dot)
     if auto and fitted:

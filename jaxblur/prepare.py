@@ -38,6 +38,7 @@ __all__ = [
     "prepare_capture",
     "monocular",
     "view_start",
+    "Shapes",
 ]
 
 Box = tuple[int, int, int, int]  # a crop of an image: (u0, v0, width, height), pixels
@@ -57,6 +58,26 @@ class ProblemSizes:
     substeps: int
     patch: int
     ring: int
+
+
+@dataclass(frozen=True)
+class Shapes:
+    """The shapes that key a fit's compilation: the crop size (w, h) in px and the
+    `ProblemSizes`. A capture's dots share one; a sequence passes the union of its frames'
+    (`prepare_capture(shapes=)`) so that every frame reuses one compiled fit."""
+
+    crop: tuple[int, int]
+    sizes: ProblemSizes
+
+    def union(self, other: Shapes | None) -> Shapes:
+        """The elementwise larger of two (each serves what either served)."""
+        if other is None:
+            return self
+        a, b = self.sizes, other.sizes
+        return Shapes(
+            (max(self.crop[0], other.crop[0]), max(self.crop[1], other.crop[1])),
+            ProblemSizes(max(a.substeps, b.substeps), max(a.patch, b.patch), max(a.ring, b.ring)),
+        )
 
 
 def moment_step_px(rig: StereoRig, D: np.ndarray) -> float:
@@ -335,6 +356,14 @@ class PreparedCapture:
     problems: list[FitProblem] = dataclasses.field(default_factory=list)
     alternatives: list[FitProblem] = dataclasses.field(default_factory=list)
 
+    @property
+    def shapes(self) -> Shapes | None:
+        """The crop size and sizes every problem of this capture has (None without dots)."""
+        if self.sizes is None or not self.boxes:
+            return None
+        w, h = self.boxes[0][0][2:4]
+        return Shapes((int(w), int(h)), self.sizes)
+
     def rebuilt(self, **changes) -> PreparedCapture:
         """The same dots, detections and starts, their problems built again with
         `changes` to `gain` and `psf_search` (`prepare_problem`)."""
@@ -369,6 +398,8 @@ def prepare_capture(
     *,
     moments: int | None = None,
     gain: float | None = None,
+    shapes: Shapes | None = None,
+    build: bool = True,
 ) -> PreparedCapture:
     """Detect and match every dot, triangulate initial paths, and build their problems.
 
@@ -377,7 +408,10 @@ def prepare_capture(
     (their blob centres triangulate behind a camera, or their streak's ends cannot be
     undistorted); saturated pixels get zero weight. `moments`: N (default: the
     capture's). `gain` (gray levels per electron): weight the pixels by shot noise too
-    (`prepare_problem`).
+    (`prepare_problem`). `shapes`: at least this crop size and these sizes (a sequence's,
+    so that its frames share one compiled fit; `PreparedCapture.shapes` is what was used).
+    `build` False: detections, starts and shapes only, no problems (to probe a frame's
+    shapes).
     """
     config = FitConfig() if config is None else config
     n = int(moments or capture.moments)
@@ -440,11 +474,18 @@ def prepare_capture(
     # One crop size and one set of static sizes for all dots: one compilation per capture.
     w = _round_up(max(max(t.crop_left.width, t.crop_right.width) for t in usable))
     h = _round_up(max(max(t.crop_left.height, t.crop_right.height) for t in usable))
-    shape = capture.left.shape
+    target = DotTarget(capture.radius_mm, capture.polarity)
+    own = Shapes((w, h), problem_sizes(capture.rig, target, [D0 for _r0, D0 in inits], config))
+    used = own.union(shapes)
+    # A crop no larger than the image (a sequence's union may exceed a small frame).
+    H, W = capture.left.shape
+    used = dataclasses.replace(used, crop=(min(used.crop[0], W), min(used.crop[1], H)))
     prep.boxes = [
-        (_centred_box(tg.crop_left, (w, h), shape), _centred_box(tg.crop_right, (w, h), shape))
+        (
+            _centred_box(tg.crop_left, used.crop, (H, W)),
+            _centred_box(tg.crop_right, used.crop, (H, W)),
+        )
         for tg in usable
     ]
-    target = DotTarget(capture.radius_mm, capture.polarity)
-    prep.sizes = problem_sizes(capture.rig, target, [D0 for _r0, D0 in inits], config)
-    return prep.rebuilt(gain=gain)
+    prep.sizes = used.sizes
+    return prep.rebuilt(gain=gain) if build else prep

@@ -83,7 +83,7 @@ def model_name(config: FitConfig, result: FitResult) -> str:
     return f"poly{int(result.degree)}" if config.path == "poly" else config.path
 
 
-def _moments(t, r, D, D_sd=None, D_cov=None) -> list[dict]:
+def _moments(t, r, D, D_sd=None, D_cov=None, V=None, V_sd=None) -> list[dict]:
     out = []
     for i in range(len(t)):
         m = {
@@ -91,10 +91,14 @@ def _moments(t, r, D, D_sd=None, D_cov=None) -> list[dict]:
             "D_mm": np.asarray(D[i]).tolist(),
             "r_rad": np.asarray(r[i]).tolist(),
         }
-        if D_sd is not None:
-            m["D_sd_mm"] = np.asarray(D_sd[i]).tolist()
-        if D_cov is not None:
-            m["D_cov_mm2"] = np.asarray(D_cov[i]).tolist()
+        for key, v in (
+            ("D_sd_mm", D_sd),
+            ("D_cov_mm2", D_cov),
+            ("dD_dt_mm", V),
+            ("dD_dt_sd_mm", V_sd),
+        ):
+            if v is not None:
+                m[key] = np.asarray(v[i]).tolist()
         out.append(m)
     return out
 
@@ -121,7 +125,7 @@ def target_dict(f: FittedTarget) -> dict:
         "seconds": float(f.seconds),
         "flags": list(f.target.flags),
         "crops_px": [list(map(int, b)) for b in f.boxes],
-        "moments": _moments(t, res.r, res.D, res.D_sd, res.D_cov),
+        "moments": _moments(t, res.r, res.D, res.D_sd, res.D_cov, res.V, res.V_sd),
         "initial_moments": _moments(t, res.r0, res.D0),
     }
 
@@ -156,12 +160,14 @@ def result_dict(
     settings: Any = None,
     *,
     complete: bool = True,
+    sequence: dict | None = None,
 ) -> dict:
     """The result.json of a capture (docs/formats.md): the fitted dots, the skipped ones,
     and what is needed to read them (schema version, conventions, the `settings` used, the
     calibration's hash). `complete` False marks a result written before every dot was
-    fitted (a run that failed late)."""
-    return {
+    fitted (a run that failed late). `sequence`: a sequence frame's {"frame", "time_s",
+    "frame_rate_hz", "exposure_s", "linked"} (docs/formats.md, "Sequences")."""
+    out = {
         "schema_version": SCHEMA_VERSION,
         "jaxblur_version": __version__,
         "capture": str(capture.folder),
@@ -173,6 +179,9 @@ def result_dict(
         "targets": [target_dict(f) for f in fitted],
         "skipped": skipped,
     }
+    if sequence is not None:
+        out["sequence"] = sequence
+    return out
 
 
 def csv_rows(result: dict) -> list[dict]:

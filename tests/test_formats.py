@@ -317,7 +317,8 @@ def test_docs_describe_result_json_as_its_schema(section, definition):
         assert _doc_types(type_cell) == _schema_types(node["properties"][key], defs), key
     if definition == "moment":  # the initial path's moments: the same, less the uncertainty
         initial = set(defs["initial_moment"]["properties"])
-        assert initial == set(node["properties"]) - {"D_sd_mm", "D_cov_mm2"}
+        uncertain = {"D_sd_mm", "D_cov_mm2", "dD_dt_mm", "dD_dt_sd_mm"}
+        assert initial == set(node["properties"]) - uncertain
 
 
 def test_docs_name_the_skipped_entries_keys():

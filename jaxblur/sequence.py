@@ -1,0 +1,569 @@
+"""A stereo video in, marker trajectories out: each frame fitted, the frames linked.
+
+`fit_sequence` fits every frame of a `io.SequenceCapture` through `pipeline.fit_capture`
+(the single-pair search, unchanged) and writes each frame's result file as it is done
+(`DIR/frame_000100.json`, the single-pair contract), so an interrupted run resumes where
+it stopped. Every frame is fitted at one set of shapes (`prepare.Shapes`, probed on a few
+frames first), so the fit compiles once per run, not once per frame.
+
+`link_sequence` then reads the frame files back (a few numbers a dot: memory does not grow
+with the images) and links them:
+
+- tracking: each dot of frame k is assigned to a marker's track by the Hungarian method on
+  the 3-D distance between its path's centroid and the track's predicted centroid (constant
+  velocity from the track's last two frames; from one frame, the path's own chord carried
+  across the frame period in either direction), within a gate. A dot outside every gate
+  starts a track; a track unseen for more than `max_missing` frames ends.
+- direction: one blurred pair does not show which way a dot moved. Along a track, each
+  frame's moment order is chosen so that consecutive paths join: the end of frame k,
+  carried across the gap between exposures with the mean of the two end velocities
+  (exact for constant acceleration), must meet the start of frame k + 1. A Viterbi pass
+  over the two orders of each frame finds the best joins; a frame's order is "resolved"
+  where the other order costs at least `resolve_chi2` more in χ² (the joins' mismatch over
+  their uncertainty), else "ambiguous".
+
+The frame files are rewritten with the track ids (`id`; the detection's own id in
+`detection`) and the chosen order; trajectories.csv has one row per marker, frame and
+moment, with velocities from the path model's derivative (`FitResult.V`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .io import FrameError, SequenceCapture, write_csv, write_result
+from .pipeline import Settings, fit_capture
+from .prepare import Shapes, prepare_capture
+from .result import result_dict, rig_hash, settings_dict
+
+__all__ = [
+    "TRAJECTORY_COLUMNS",
+    "LinkSettings",
+    "FrameEvent",
+    "SequenceRun",
+    "frame_path",
+    "probe_shapes",
+    "fit_sequence",
+    "link_sequence",
+]
+
+logger = logging.getLogger("jaxblur")
+
+TRAJECTORY_COLUMNS = (
+    "id",
+    "frame",
+    "moment",
+    "time_s",
+    "x_mm",
+    "y_mm",
+    "z_mm",
+    "sd_x_mm",
+    "sd_y_mm",
+    "sd_z_mm",
+    "vx_mm_s",
+    "vy_mm_s",
+    "vz_mm_s",
+    "sd_vx_mm_s",
+    "sd_vy_mm_s",
+    "sd_vz_mm_s",
+    "quality",
+    "direction",
+)
+
+
+@dataclass(frozen=True)
+class LinkSettings:
+    """How frames are linked into tracks and directions (`link_sequence`)."""
+
+    # A dot joins a track only within this distance (mm) of the track's prediction, plus
+    # `gate_paths` × the length of the track's last path (a fast marker's prediction is
+    # less certain than a slow one's).
+    gate_mm: float = 5.0
+    gate_paths: float = 1.0
+    # A track unseen for more frames than this ends; a marker seen again later is a new one.
+    max_missing: int = 2
+    # A frame's order is resolved where the other order's joins cost this much more χ².
+    resolve_chi2: float = 25.0
+    # The joins' uncertainty floor (mm): what the path models cannot say about the motion
+    # between exposures.
+    join_floor_mm: float = 0.01
+
+
+def frame_path(out_dir: str | Path, frame: int) -> Path:
+    """The result file of frame `frame`: DIR/frame_000100.json."""
+    return Path(out_dir) / f"frame_{int(frame):06d}.json"
+
+
+@dataclass(frozen=True)
+class FrameEvent:
+    """What `fit_sequence` reports per frame: `stage` is "fitted", "resumed" (an existing
+    result with the same settings kept) or "skipped" (the frame cannot be read); `done` of
+    `total` frames; `dots` fitted in it and `compiled` (new XLA compilations it caused)."""
+
+    stage: str
+    frame: int
+    done: int
+    total: int
+    dots: int = 0
+    seconds: float = 0.0
+    compiled: int = 0
+    note: str = ""
+
+
+@dataclass
+class SequenceRun:
+    """What `fit_sequence` did: the frames fitted, resumed and skipped (with reasons), the
+    shapes fitted at, and the compilations counted (`compile_count`: all XLA compilations
+    of the run; `compiles_after_first`: those after the first fitted frame)."""
+
+    fitted: list[int] = dataclasses.field(default_factory=list)
+    resumed: list[int] = dataclasses.field(default_factory=list)
+    skipped: list[dict] = dataclasses.field(default_factory=list)
+    shapes: Shapes | None = None
+    compile_count: int = 0
+    compiles_after_first: int = 0
+    seconds: float = 0.0
+
+
+class _Compiles:
+    """Counts the executables XLA compiles while installed: jax.monitoring's backend-compile
+    events, less the persistent cache's hits (which report as compile events too)."""
+
+    COMPILE = "/jax/core/compile/backend_compile_duration"
+    HIT = "/jax/compilation_cache/cache_hits"
+    count = 0
+    _installed = False
+
+    @classmethod
+    def install(cls) -> None:
+        if not cls._installed:
+            import jax.monitoring
+
+            def on_duration(name: str, _secs: float, **_kw) -> None:
+                if name == cls.COMPILE:
+                    cls.count += 1
+
+            def on_event(name: str, **_kw) -> None:
+                if name == cls.HIT:
+                    cls.count -= 1
+
+            jax.monitoring.register_event_duration_secs_listener(on_duration)
+            jax.monitoring.register_event_listener(on_event)
+            cls._installed = True
+
+
+def probe_shapes(
+    seq: SequenceCapture, settings: Settings, frames: Sequence[int], probes: int = 8
+) -> Shapes | None:
+    """The union of the shapes (`prepare.Shapes`) of up to `probes` frames spread over
+    `frames`: detection and starts only, no fit. Frames that cannot be read are passed
+    over (the fit reports them)."""
+    frames = list(frames)
+    if not frames:
+        return None
+    pick = sorted(
+        {frames[int(i)] for i in np.linspace(0, len(frames) - 1, min(probes, len(frames)))}
+    )
+    shapes = None
+    for k in pick:
+        try:
+            cap = seq.frame(k)
+        except FrameError:
+            continue
+        prep = prepare_capture(cap, settings.fit, moments=settings.moments, build=False)
+        own = prep.shapes
+        shapes = own if shapes is None else (shapes.union(own) if own is not None else shapes)
+    return shapes
+
+
+def _frame_info(seq: SequenceCapture, k: int, linked: bool = False) -> dict:
+    return {
+        "frame": int(k),
+        "time_s": float(seq.time_s(k)),
+        "frame_rate_hz": float(seq.spec.frame_rate_hz),
+        "exposure_s": float(seq.spec.exposure_s),
+        "linked": bool(linked),
+    }
+
+
+def _resumable(path: Path, seq: SequenceCapture, k: int, settings: dict, rig: str) -> bool:
+    """Whether frame k's existing result was written by a complete run with these settings,
+    this calibration and this sequence's timing."""
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+    info = old.get("sequence") or {}
+    want = _frame_info(seq, k)
+    return (
+        old.get("complete") is True
+        and old.get("settings") == settings
+        and old.get("calibration_sha256") == rig
+        and all(info.get(key) == want[key] for key in ("frame", "frame_rate_hz", "exposure_s"))
+    )
+
+
+def fit_sequence(
+    seq: SequenceCapture,
+    out_dir: str | Path,
+    settings: Settings | None = None,
+    *,
+    frames: Sequence[int] | None = None,
+    resume: bool = True,
+    on_frame: Callable[[FrameEvent], None] | None = None,
+    shapes: Shapes | None = None,
+) -> SequenceRun:
+    """Fit frames of a sequence, one result file per frame (`frame_path`), written
+    atomically as each frame is done.
+
+    `frames` (default: all of `seq.frames`) lets several processes share a sequence.
+    `resume`: a frame whose file exists, complete and with the same settings, calibration
+    and timing, is kept as it is. A frame that cannot be read (missing, unreadable, another
+    size) is reported in the returned `SequenceRun.skipped` and the run goes on. `shapes`
+    (default: `probe_shapes`) are the crop size and sizes every frame is fitted at, grown
+    where a frame needs more (one more compilation, logged)."""
+    settings = Settings() if settings is None else settings
+    on_frame = on_frame or (lambda event: None)
+    frames = list(seq.frames if frames is None else frames)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _Compiles.install()
+    c0, t0 = _Compiles.count, time.perf_counter()
+    wanted = settings_dict(settings)
+    rig = rig_hash(seq.rig)
+    run = SequenceRun()
+    todo = []
+    for k in frames:
+        if resume and frame_path(out_dir, k).is_file():
+            if _resumable(frame_path(out_dir, k), seq, k, wanted, rig):
+                run.resumed.append(k)
+                on_frame(FrameEvent("resumed", k, len(run.resumed), len(frames)))
+                continue
+        todo.append(k)
+    shapes = shapes if shapes is not None else probe_shapes(seq, settings, todo)
+    run.shapes = shapes
+    c_first = None
+    for k in todo:
+        done = len(run.fitted) + len(run.resumed) + len(run.skipped) + 1
+        c_k, t_k = _Compiles.count, time.perf_counter()
+        try:
+            cap = seq.frame(k)
+        except FrameError as err:
+            run.skipped.append({"frame": int(k), "reason": str(err)})
+            logger.warning("frame %d skipped: %s", k, err)
+            on_frame(FrameEvent("skipped", k, done, len(frames), note=str(err)))
+            continue
+        used: list[Shapes] = []
+
+        def on_dot(event, used=used):
+            if event.stage == "compiling" and event.shapes is not None:
+                used.append(event.shapes)
+
+        fitted, skipped = fit_capture(cap, settings, on_dot=on_dot, shapes=shapes)
+        if used and used[0] != shapes:
+            # A frame that needs more than the probed frames did: the later frames keep
+            # the larger shapes, so this costs one compilation, not one a frame.
+            logger.info("frame %d needs larger shapes (%s): the fit compiles again", k, used[0])
+            shapes = used[0]
+            run.shapes = shapes
+        result = result_dict(cap, fitted, skipped, settings, sequence=_frame_info(seq, k))
+        write_result(frame_path(out_dir, k), result)
+        run.fitted.append(k)
+        if c_first is None:
+            c_first = _Compiles.count
+        on_frame(
+            FrameEvent(
+                "fitted",
+                k,
+                done,
+                len(frames),
+                dots=len(fitted),
+                seconds=time.perf_counter() - t_k,
+                compiled=_Compiles.count - c_k,
+            )
+        )
+    run.compile_count = _Compiles.count - c0
+    run.compiles_after_first = 0 if c_first is None else _Compiles.count - c_first
+    run.seconds = time.perf_counter() - t0
+    return run
+
+
+# ----------------------------------------------------------------------------- linking
+@dataclass
+class _Dot:
+    """One fitted dot of one frame, as the frame file has it (raw moment order)."""
+
+    frame: int
+    index: int  # its place in the frame file's "targets"
+    D: np.ndarray  # (N, 3) mm
+    D_sd: np.ndarray  # (N, 3) mm
+    V: np.ndarray  # (N, 3) mm per exposure
+    V_sd: np.ndarray  # (N, 3)
+    t: np.ndarray  # (N,) fractions of the exposure
+
+    @property
+    def centroid(self) -> np.ndarray:
+        return self.D.mean(axis=0)
+
+    @property
+    def chord(self) -> np.ndarray:
+        return self.D[-1] - self.D[0]
+
+
+def _array(moments: list[dict], key: str) -> np.ndarray:
+    return np.array(
+        [[np.nan if v is None else v for v in (m.get(key) or [None] * 3)] for m in moments],
+        dtype=float,
+    )
+
+
+def _dots(k: int, result: dict) -> list[_Dot]:
+    out = []
+    for i, tg in enumerate(result["targets"]):
+        ms = tg["moments"]
+        out.append(
+            _Dot(
+                k,
+                i,
+                _array(ms, "D_mm"),
+                _array(ms, "D_sd_mm"),
+                _array(ms, "dD_dt_mm"),
+                _array(ms, "dD_dt_sd_mm"),
+                np.array([m["t"] for m in ms], dtype=float),
+            )
+        )
+    return out
+
+
+def _track(
+    frames: list[int],
+    dots: dict[int, list[_Dot]],
+    period_s: float,
+    exposure_s: float,
+    link: LinkSettings,
+):
+    """Tracks as lists of dots (in frame order), by Hungarian assignment within gates."""
+    from scipy.optimize import linear_sum_assignment
+
+    tracks: list[list[_Dot]] = []
+    active: list[int] = []  # indices into tracks
+    events: list[dict] = []
+    for k in frames:
+        here = dots.get(k, [])
+        live = [j for j in active if k - tracks[j][-1].frame <= link.max_missing + 1]
+        for j in set(active) - set(live):
+            events.append({"frame": int(k), "id": j, "event": "left"})
+        active = live
+        cost = np.full((len(active), len(here)), np.inf)
+        for a, j in enumerate(active):
+            last = tracks[j][-1]
+            steps = k - last.frame  # frames since the track was last seen
+            if len(tracks[j]) >= 2:
+                prev = tracks[j][-2]
+                vel = (last.centroid - prev.centroid) / (last.frame - prev.frame)
+                preds = [last.centroid + vel * steps]
+            else:
+                # One frame: its chord over an exposure, carried over `steps` frame periods,
+                # either way (which way is not known yet).
+                hop = last.chord * (steps * period_s / exposure_s)
+                preds = [last.centroid + hop, last.centroid - hop]
+            gate = link.gate_mm + link.gate_paths * float(np.linalg.norm(last.chord)) * steps * (
+                period_s / exposure_s
+            )
+            for b, d in enumerate(here):
+                dist = min(float(np.linalg.norm(d.centroid - p)) for p in preds)
+                if dist <= gate:
+                    cost[a, b] = dist
+        taken = set()
+        if cost.size:
+            big = 1e9
+            rows, cols = linear_sum_assignment(np.where(np.isfinite(cost), cost, big))
+            for a, b in zip(rows, cols, strict=True):
+                if np.isfinite(cost[a, b]):
+                    tracks[active[a]].append(here[b])
+                    taken.add(b)
+        for b, d in enumerate(here):
+            if b not in taken:
+                tracks.append([d])
+                active.append(len(tracks) - 1)
+                if k != frames[0]:
+                    events.append({"frame": int(k), "id": len(tracks) - 1, "event": "appeared"})
+    return tracks, events
+
+
+def _ends(d: _Dot, reverse: bool, exposure_s: float):
+    """(start, start velocity, end, end velocity, their variances) of a dot's path in one
+    order; velocities in mm/s, times of the first and last moments as fractions."""
+    D, V = d.D, d.V / exposure_s
+    Vs = d.V_sd / exposure_s
+    if reverse:
+        D, V, Vs, sd = D[::-1], -V[::-1], Vs[::-1], d.D_sd[::-1]
+    else:
+        sd = d.D_sd
+    return D[0], V[0], sd[0] ** 2, Vs[0] ** 2, D[-1], V[-1], sd[-1] ** 2, Vs[-1] ** 2
+
+
+def _join_chi2(
+    a: _Dot, ra: bool, b: _Dot, rb: bool, period_s: float, exposure_s: float, link: LinkSettings
+) -> float:
+    """χ² of the join from dot a (order ra) to the next frame's dot b (order rb)."""
+    *_, end, v_end, var_end, vvar_end = _ends(a, ra, exposure_s)
+    start, v_start, var_start, vvar_start, *_ = _ends(b, rb, exposure_s)
+    # Time from a's last moment to b's first: the frame gap less the exposure between them.
+    gap = (b.frame - a.frame) * period_s + (b.t[0] - a.t[-1]) * exposure_s
+    miss = end + 0.5 * (v_end + v_start) * gap - start
+    var = var_end + var_start + (0.5 * gap) ** 2 * (vvar_end + vvar_start) + link.join_floor_mm**2
+    var = np.where(np.isfinite(var), var, link.join_floor_mm**2)
+    return float(np.sum(miss**2 / var))
+
+
+def _directions(track: list[_Dot], period_s: float, exposure_s: float, link: LinkSettings):
+    """Each dot's order (True: reversed) and whether it is resolved, by Viterbi over the
+    two orders of each frame along the track (joins only between frames at most
+    `max_missing` + 1 apart)."""
+    n = len(track)
+    if n == 1:
+        return [False], [False]
+    # join[j][x][y]: χ² from dot j in order x to dot j+1 in order y.
+    join = np.zeros((n - 1, 2, 2))
+    for j in range(n - 1):
+        for x in (0, 1):
+            for y in (0, 1):
+                join[j, x, y] = _join_chi2(
+                    track[j], bool(x), track[j + 1], bool(y), period_s, exposure_s, link
+                )
+    fwd = np.zeros((n, 2))
+    for j in range(1, n):
+        fwd[j] = np.min(fwd[j - 1][:, None] + join[j - 1], axis=0)
+    bwd = np.zeros((n, 2))
+    for j in range(n - 2, -1, -1):
+        bwd[j] = np.min(join[j] + bwd[j + 1][None, :], axis=1)
+    total = fwd + bwd  # the best total with dot j held in each order
+    order = [bool(np.argmin(total[j])) for j in range(n)]
+    resolved = [bool(abs(total[j, 1] - total[j, 0]) >= link.resolve_chi2) for j in range(n)]
+    return order, resolved
+
+
+def _reversed_moments(ms: list[dict]) -> list[dict]:
+    """The moments in the other order: each keeps its time t, takes the pose of moment
+    N − 1 − i, and the velocity changes sign."""
+    out = []
+    for m, src in zip(ms, ms[::-1], strict=True):
+        new = dict(src)
+        new["t"] = m["t"]
+        for key in ("dD_dt_mm",):
+            if src.get(key) is not None:
+                new[key] = [None if v is None else -v for v in src[key]]
+        out.append(new)
+    return out
+
+
+def link_sequence(
+    seq: SequenceCapture,
+    out_dir: str | Path,
+    link: LinkSettings | None = None,
+    *,
+    skipped_frames: Sequence[dict] = (),
+) -> dict:
+    """Link the frame files of a fitted sequence (`fit_sequence`) into tracks: rewrite each
+    frame file with track ids and the chosen moment order, and write DIR/trajectories.csv,
+    DIR/skipped_frames.json and DIR/tracks.json. Returns tracks.json's content."""
+    link = LinkSettings() if link is None else link
+    out_dir = Path(out_dir)
+    period, exposure = 1.0 / seq.spec.frame_rate_hz, seq.spec.exposure_s
+    results: dict[int, dict] = {}
+    skipped = {int(s["frame"]): s for s in skipped_frames}
+    for k in seq.frames:
+        p = frame_path(out_dir, k)
+        if not p.is_file():
+            skipped.setdefault(int(k), {"frame": int(k), "reason": f"{p}: no result (not fitted)"})
+            continue
+        results[k] = json.loads(p.read_text())
+    frames = sorted(results)
+    dots = {k: _dots(k, results[k]) for k in frames}
+    tracks, events = _track(frames, dots, period, exposure, link)
+    rows: list[dict] = []
+    summary_tracks = []
+    flips = {}
+    n_resolved = 0
+    for tid, track in enumerate(tracks):
+        order, resolved = _directions(track, period, exposure, link)
+        for d, rev, res in zip(track, order, resolved, strict=True):
+            flips[(d.frame, d.index)] = (tid, rev, res)
+        seen = [d.frame for d in track]
+        summary_tracks.append(
+            {
+                "id": tid,
+                "first_frame": int(seen[0]),
+                "last_frame": int(seen[-1]),
+                "frames": len(seen),
+                "missing_frames": [
+                    int(k) for k in seq.frames if seen[0] <= k <= seen[-1] and k not in set(seen)
+                ],
+                "resolved": int(sum(resolved)),
+            }
+        )
+    for k in frames:
+        res = results[k]
+        for i, tg in enumerate(res["targets"]):
+            tid, rev, ok = flips[(k, i)]
+            if "detection" not in tg:
+                tg["detection"] = tg["id"]
+            tg["id"] = tid
+            if rev:
+                tg["moments"] = _reversed_moments(tg["moments"])
+                tg["initial_moments"] = _reversed_moments(tg["initial_moments"])
+            tg["direction"] = "resolved" if ok else "ambiguous"
+            n_resolved += ok
+            t0 = float(res["sequence"]["time_s"])
+            for m_i, m in enumerate(tg["moments"]):
+                v = [None if x is None else x / exposure for x in (m.get("dD_dt_mm") or [None] * 3)]
+                sv = [
+                    None if x is None else x / exposure
+                    for x in (m.get("dD_dt_sd_mm") or [None] * 3)
+                ]
+                sd = m.get("D_sd_mm") or [None] * 3
+                row = {
+                    "id": tid,
+                    "frame": k,
+                    "moment": m_i + 1,
+                    "time_s": t0 + float(m["t"]) * exposure,
+                    "quality": tg.get("quality"),
+                    "direction": tg["direction"],
+                }
+                row.update(zip(("x_mm", "y_mm", "z_mm"), m["D_mm"], strict=True))
+                row.update(zip(("sd_x_mm", "sd_y_mm", "sd_z_mm"), sd, strict=True))
+                row.update(zip(("vx_mm_s", "vy_mm_s", "vz_mm_s"), v, strict=True))
+                row.update(zip(("sd_vx_mm_s", "sd_vy_mm_s", "sd_vz_mm_s"), sv, strict=True))
+                rows.append(row)
+        res["targets"].sort(key=lambda tg: tg["id"])
+        res["sequence"]["linked"] = True
+        write_result(frame_path(out_dir, k), res)
+    rows.sort(key=lambda r: (r["id"], r["frame"], r["moment"]))
+    write_csv(out_dir / "trajectories.csv", TRAJECTORY_COLUMNS, rows)
+    skipped_list = [skipped[k] for k in sorted(skipped)]
+    write_result(out_dir / "skipped_frames.json", {"skipped_frames": skipped_list})
+    n_dots = sum(len(v) for v in dots.values())
+    good = sum(tg.get("quality") == "good" for r in results.values() for tg in r["targets"])
+    summary: dict[str, Any] = {
+        "frames": len(seq.frames),
+        "frames_fitted": len(frames),
+        "frames_skipped": len(skipped_list),
+        "dot_frames": n_dots,
+        "good": int(good),
+        "direction_resolved": int(n_resolved),
+        "tracks": summary_tracks,
+        "events": events,
+        "link": dataclasses.asdict(link),
+    }
+    write_result(out_dir / "tracks.json", summary)
+    return summary

@@ -1,0 +1,200 @@
+"""Linking a sequence's frames (`jaxblur.sequence.link_sequence`) on frame files written
+from a known continuous motion: markers on a rotating disc, each frame's moments put in a
+random order and its dots shuffled, one marker missing from a frame and one frame missing.
+No fit: the frames are the truth plus noise at the size of a fit's bound, so what is
+checked is the linking alone (ids, direction, velocities, the reports)."""
+
+from __future__ import annotations
+
+import csv
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from jaxblur.io import write_result
+from jaxblur.render import moment_times
+from jaxblur.sequence import LinkSettings, frame_path, link_sequence
+
+RATE, EXPOSURE, N = 2000.0, 2.5e-4, 8
+FIRST, COUNT = 40, 12
+SD = 0.02  # mm: a fit's bound at ~10 px of blur
+
+
+def _disc(marker: int, time_s: np.ndarray):
+    """Position and velocity (mm, mm/s) of marker m on a disc spinning at 60 rad/s, 800 mm
+    away, seen tilted."""
+    w, R = 60.0, (40.0, 55.0, 70.0)[marker]
+    phase = 2.1 * marker
+    a = w * time_s + phase
+    tilt = np.deg2rad(25.0)
+    x = R * np.cos(a)
+    y = R * np.sin(a) * np.cos(tilt)
+    z = 800.0 + R * np.sin(a) * np.sin(tilt)
+    vx = -R * w * np.sin(a)
+    vy = R * w * np.cos(a) * np.cos(tilt)
+    vz = R * w * np.cos(a) * np.sin(tilt)
+    return np.stack([x, y, z], -1), np.stack([vx, vy, vz], -1)
+
+
+def _frame_result(k: int, dots: list[dict]) -> dict:
+    return {
+        "complete": True,
+        "settings": None,
+        "targets": dots,
+        "skipped": [],
+        "sequence": {
+            "frame": k,
+            "time_s": (k - FIRST) / RATE,
+            "frame_rate_hz": RATE,
+            "exposure_s": EXPOSURE,
+            "linked": False,
+        },
+    }
+
+
+@pytest.fixture(scope="module")
+def linked(tmp_path_factory):
+    out = tmp_path_factory.mktemp("linked")
+    rng = np.random.default_rng(3)
+    t = moment_times(N)
+    truth, flipped = {}, {}
+    for k in range(FIRST, FIRST + COUNT):
+        if k == FIRST + 6:
+            continue  # a frame that was never fitted (e.g. unreadable)
+        dots = []
+        for m in range(3):
+            if (k, m) == (FIRST + 3, 1):
+                continue  # marker 1 not found in this frame
+            time_s = (k - FIRST) / RATE + t * EXPOSURE
+            D, V = _disc(m, time_s)
+            truth[(k, m)] = (D, V)
+            Dn = D + rng.normal(0.0, SD, D.shape)
+            Vn = V * EXPOSURE + rng.normal(0.0, 5 * SD, V.shape)  # mm per exposure
+            flip = bool(rng.integers(2))
+            flipped[(k, m)] = flip
+            if flip:
+                Dn, Vn = Dn[::-1], -Vn[::-1]
+            moments = [
+                {
+                    "t": float(t[i]),
+                    "D_mm": Dn[i].tolist(),
+                    "r_rad": [0.0, 0.0, 0.0],
+                    "D_sd_mm": [SD] * 3,
+                    "dD_dt_mm": Vn[i].tolist(),
+                    "dD_dt_sd_mm": [5 * SD] * 3,
+                }
+                for i in range(N)
+            ]
+            dots.append(
+                {"id": 10 + m, "quality": "good", "moments": moments, "initial_moments": moments}
+            )
+        rng.shuffle(dots)  # the detection order is not the markers' order
+        write_result(frame_path(out, k), _frame_result(k, dots))
+    seq = SimpleNamespace(
+        frames=tuple(range(FIRST, FIRST + COUNT)),
+        spec=SimpleNamespace(frame_rate_hz=RATE, exposure_s=EXPOSURE),
+    )
+    summary = link_sequence(seq, out)
+    return out, summary, truth, flipped
+
+
+def _marker_of(dot: dict) -> int:
+    return int(dot["detection"]) - 10
+
+
+def test_each_marker_keeps_one_id_across_frames(linked):
+    out, summary, _, _ = linked
+    ids = {}
+    for k in range(FIRST, FIRST + COUNT):
+        p = frame_path(out, k)
+        if not p.is_file():
+            continue
+        for tg in json.loads(p.read_text())["targets"]:
+            ids.setdefault(_marker_of(tg), set()).add(tg["id"])
+    assert all(len(v) == 1 for v in ids.values()), ids
+    assert len({next(iter(v)) for v in ids.values()}) == 3
+    # One track per marker, across the missing frame and the frame marker 1 was not found in.
+    assert len(summary["tracks"]) == 3
+    by_frames = sorted(t["frames"] for t in summary["tracks"])
+    assert by_frames == [COUNT - 2, COUNT - 1, COUNT - 1]
+    gap = [t for t in summary["tracks"] if t["frames"] == COUNT - 2][0]
+    assert gap["missing_frames"] == [FIRST + 3, FIRST + 6]
+
+
+def test_every_frames_order_is_restored_and_resolved(linked):
+    """Whatever order each frame's moments came in, the linked files run forward in time,
+    and their velocities point the way the dot moves."""
+    out, summary, truth, flipped = linked
+    assert any(flipped.values()) and not all(flipped.values())
+    for k in range(FIRST, FIRST + COUNT):
+        p = frame_path(out, k)
+        if not p.is_file():
+            continue
+        res = json.loads(p.read_text())
+        assert res["sequence"]["linked"] is True
+        for tg in res["targets"]:
+            D_true, V_true = truth[(k, _marker_of(tg))]
+            D = np.array([m["D_mm"] for m in tg["moments"]])
+            V = np.array([m["dD_dt_mm"] for m in tg["moments"]]) / EXPOSURE
+            assert tg["direction"] == "resolved"
+            assert np.max(np.linalg.norm(D - D_true, axis=-1)) < 6 * SD
+            assert np.all(np.sum(V * V_true, axis=-1) > 0.0)
+            assert np.max(np.abs(V - V_true)) < 5 * (5 * SD / EXPOSURE)
+    assert summary["direction_resolved"] == summary["dot_frames"] == 3 * (COUNT - 1) - 1
+
+
+def test_trajectories_csv_has_the_columns_and_the_times(linked):
+    out, *_ = linked
+    with open(out / "trajectories.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0]) == [
+        "id", "frame", "moment", "time_s", "x_mm", "y_mm", "z_mm", "sd_x_mm", "sd_y_mm",
+        "sd_z_mm", "vx_mm_s", "vy_mm_s", "vz_mm_s", "sd_vx_mm_s", "sd_vy_mm_s", "sd_vz_mm_s",
+        "quality", "direction",
+    ]  # fmt: skip
+    assert len(rows) == N * (3 * (COUNT - 1) - 1)
+    r = [x for x in rows if x["frame"] == str(FIRST + 2) and x["moment"] == "3"][0]
+    want = 2 / RATE + (2.5 / N) * EXPOSURE
+    assert float(r["time_s"]) == pytest.approx(want, rel=1e-12)
+    assert float(r["sd_vx_mm_s"]) == pytest.approx(5 * SD / EXPOSURE)
+    # Time runs forward along each marker's rows.
+    for tid in {x["id"] for x in rows}:
+        ts = [float(x["time_s"]) for x in rows if x["id"] == tid]
+        assert ts == sorted(ts)
+
+
+def test_the_missing_frame_is_reported(linked):
+    out, summary, *_ = linked
+    skipped = json.loads((out / "skipped_frames.json").read_text())["skipped_frames"]
+    assert [s["frame"] for s in skipped] == [FIRST + 6]
+    assert summary["frames_skipped"] == 1
+
+
+def test_a_still_dot_is_ambiguous(tmp_path):
+    """A dot that does not move between its moments gives no direction: both orders join
+    alike, and the frame says so."""
+    t = moment_times(N)
+    for k in range(FIRST, FIRST + 3):
+        moments = [
+            {
+                "t": float(t[i]),
+                "D_mm": [0.0, 0.0, 800.0],
+                "r_rad": [0.0, 0.0, 0.0],
+                "D_sd_mm": [SD] * 3,
+                "dD_dt_mm": [0.0, 0.0, 0.0],
+                "dD_dt_sd_mm": [SD] * 3,
+            }
+            for i in range(N)
+        ]
+        dot = {"id": 0, "quality": "good", "moments": moments, "initial_moments": moments}
+        write_result(frame_path(tmp_path, k), _frame_result(k, [dot]))
+    seq = SimpleNamespace(
+        frames=(FIRST, FIRST + 1, FIRST + 2),
+        spec=SimpleNamespace(frame_rate_hz=RATE, exposure_s=EXPOSURE),
+    )
+    summary = link_sequence(seq, tmp_path, LinkSettings())
+    assert summary["direction_resolved"] == 0
+    res = json.loads(frame_path(tmp_path, FIRST + 1).read_text())
+    assert res["targets"][0]["direction"] == "ambiguous"
