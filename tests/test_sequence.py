@@ -1,0 +1,205 @@
+"""`jaxblur fit` on a synthetic sequence (markers on a spinning disc, rendered at high
+fidelity over continuous motion): one result file per frame, trajectories against the
+truth, a missing frame reported, a second run resumed, and two processes sharing the frames
+through `jax.distributed` giving the same paths as one."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxblur.io import CaptureError, FrameError, load_sequence
+from jaxblur.synth import synthesize_sequence
+
+FRAMES, MARKERS, MOMENTS = 5, 2, 8
+RATE, EXPOSURE = 2000.0, 2.5e-4
+LOST = 4  # the frame whose right image is deleted
+
+
+def _cli(args: list[str], cache: Path, timeout: float = 600) -> subprocess.CompletedProcess:
+    env = dict(os.environ, JAXBLUR_CACHE_DIR=str(cache))
+    return subprocess.run(
+        [sys.executable, "-m", "jaxblur", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=timeout,
+    )
+
+
+@pytest.fixture(scope="module")
+def sequence(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sequence")
+    seq = root / "seq"
+    truth = synthesize_sequence(
+        seq,
+        seed=1,
+        blur_px=8.0,
+        frames=FRAMES,
+        frame_rate_hz=RATE,
+        exposure_s=EXPOSURE,
+        motion="disc",
+        n_markers=MARKERS,
+        moments=MOMENTS,
+    )
+    (seq / "cam1" / f"frame_{LOST:06d}.png").unlink()
+    cache = root / "cache"  # shared by the runs below: the later ones load the fit compiled
+    run = _cli(["fit", str(seq), "--out", str(root / "out"), "-q"], cache)
+    return root, seq, truth, cache, run
+
+
+def _rows(path: Path) -> list[dict]:
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_a_sequence_writes_a_result_per_frame_and_reports_the_lost_frame(sequence):
+    root, _, _, _, run = sequence
+    assert run.returncode == 1, run.stderr  # a frame was skipped: not all good
+    out = root / "out"
+    assert sorted(p.name for p in out.glob("frame_*.json")) == [
+        f"frame_{k:06d}.json" for k in range(FRAMES) if k != LOST
+    ]
+    skipped = json.loads((out / "skipped_frames.json").read_text())["skipped_frames"]
+    assert [s["frame"] for s in skipped] == [LOST]
+    assert f"frame_{LOST:06d}.png" in skipped[0]["reason"]
+    assert "1 frames skipped" in run.stderr or "frames skipped" in run.stdout
+
+
+def test_trajectories_follow_the_truth_with_one_id_a_marker(sequence):
+    root, _, truth, _, _ = sequence
+    rows = _rows(root / "out" / "trajectories.csv")
+    true_rows = _rows(root / "seq" / "truth_trajectories.csv")
+    true = {
+        (int(r["id"]), int(r["frame"]), int(r["moment"])): r for r in true_rows
+    }  # moment from 1, as trajectories.csv
+    # Each track is the truth marker nearest to it in its first frame, and stays so.
+    tracks = sorted({int(r["id"]) for r in rows})
+    assert len(tracks) == MARKERS
+    errors, bounds, verr, vbound = [], [], [], []
+    for tid in tracks:
+        mine = [r for r in rows if int(r["id"]) == tid]
+        first = mine[0]
+        xyz = np.array([float(first[c]) for c in ("x_mm", "y_mm", "z_mm")])
+        marker = min(
+            range(MARKERS),
+            key=lambda m: np.linalg.norm(
+                xyz
+                - np.array(
+                    [float(true[(m, int(first["frame"]), int(first["moment"]))][c]) for c in ("x_mm", "y_mm", "z_mm")]
+                )
+            ),
+        )
+        for r in mine:
+            tr = true[(marker, int(r["frame"]), int(r["moment"]))]
+            assert float(r["time_s"]) == pytest.approx(float(tr["time_s"]), abs=1e-12)
+            d = np.array([float(r[c]) - float(tr[c]) for c in ("x_mm", "y_mm", "z_mm")])
+            sd = np.array([float(r[c]) for c in ("sd_x_mm", "sd_y_mm", "sd_z_mm")])
+            v = np.array([float(r[c]) - float(tr[c]) for c in ("vx_mm_s", "vy_mm_s", "vz_mm_s")])
+            vsd = np.array([float(r[c]) for c in ("sd_vx_mm_s", "sd_vy_mm_s", "sd_vz_mm_s")])
+            errors.append(np.linalg.norm(d))
+            bounds.append(np.linalg.norm(sd))
+            verr.append(np.linalg.norm(v))
+            vbound.append(np.linalg.norm(vsd))
+            assert r["direction"] == "resolved"
+    # A swapped id or a reversed frame would put errors at the markers' spacing (tens of
+    # mm) or the path's length (~3 mm); the bound is ~0.02 mm.
+    assert np.mean(errors) < 2.0 * np.mean(bounds), (np.mean(errors), np.mean(bounds))
+    assert np.mean(verr) < 2.0 * np.mean(vbound), (np.mean(verr), np.mean(vbound))
+    speed = np.mean([np.linalg.norm([float(r[c]) for c in ("vx_mm_s", "vy_mm_s", "vz_mm_s")]) for r in true_rows])
+    assert np.mean(verr) < 0.1 * speed
+
+
+def test_a_second_run_keeps_the_frames_it_has(sequence):
+    root, seq, _, cache, _ = sequence
+    out = root / "out"
+    before = {p.name: p.read_text() for p in out.glob("frame_*.json")}
+    again = _cli(["fit", str(seq), "--out", str(out), "-q"], cache)
+    assert again.returncode == 1, again.stderr
+    assert f"kept {FRAMES - 1} already fitted" in again.stdout
+    assert "fitted 0 frames" in again.stdout
+    assert {p.name: p.read_text() for p in out.glob("frame_*.json")} == before
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_share_the_frames_and_get_the_same_paths(sequence):
+    """jax.distributed with a coordinator on 127.0.0.1, one CPU device a process: each
+    fits every other frame, process 0 links them; the paths are those of one process."""
+    root, seq, _, cache, _ = sequence
+    out = root / "out2"
+    address = f"127.0.0.1:{_free_port()}"
+    env = dict(os.environ, JAXBLUR_CACHE_DIR=str(cache))
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "jaxblur", "fit", str(seq), "--out", str(out), "-q",
+             "--processes", "2", "--process-id", str(i), "--coordinator", address],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        )  # fmt: skip
+        for i in range(2)
+    ]
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert procs[0].returncode == 1, outs[0][1]
+    assert procs[1].returncode == 0, outs[1][1]
+    assert "process 0/2: fitted 2 frames" in outs[0][0]
+    assert "process 1/2: fitted 2 frames" in outs[1][0]
+    one, two = _rows(root / "out" / "trajectories.csv"), _rows(out / "trajectories.csv")
+    assert len(one) == len(two) == MARKERS * (FRAMES - 1) * MOMENTS
+    for a, b in zip(one, two, strict=True):
+        assert (a["id"], a["frame"], a["moment"], a["direction"]) == (
+            b["id"], b["frame"], b["moment"], b["direction"],
+        )  # fmt: skip
+        for c in ("x_mm", "y_mm", "z_mm", "vx_mm_s"):
+            assert float(a[c]) == pytest.approx(float(b[c]), abs=1e-6)
+
+
+def test_bad_sequences_name_the_key_before_any_fit(sequence, tmp_path):
+    _, seq, _, _, _ = sequence
+    good = json.loads((seq / "capture.json").read_text())
+    import shutil
+
+    def with_sequence(**change):
+        folder = tmp_path / f"case{len(list(tmp_path.iterdir()))}"
+        shutil.copytree(seq, folder)
+        cj = json.loads(json.dumps(good))
+        for k, v in change.items():
+            if v is None:
+                cj["sequence"].pop(k)
+            else:
+                cj["sequence"][k] = v
+        (folder / "capture.json").write_text(json.dumps(cj))
+        return folder
+
+    cases = [
+        (dict(frame_rate_hz=None), "sequence.frame_rate_hz"),
+        (dict(frame_rate_hz=0), "sequence.frame_rate_hz"),
+        (dict(exposure_s=-1e-4), "sequence.exposure_s"),
+        (dict(exposure_s=1e-3), "sequence.exposure_s"),  # longer than the frame period
+        (dict(left="cam0/other_%06d.png"), "sequence.left"),
+        (dict(right="cam1/frame_%06d.png", first=50), "sequence.left"),
+    ]
+    for change, key in cases:
+        with pytest.raises(CaptureError, match=key.replace(".", r"\.")):
+            load_sequence(with_sequence(**change))
+    # A frame of another size is skipped when it is read, naming its file.
+    import cv2
+
+    folder = with_sequence()
+    small = np.zeros((100, 120), np.uint8)
+    cv2.imwrite(str(folder / "cam0" / "frame_000002.png"), small)
+    s = load_sequence(folder)
+    with pytest.raises(FrameError, match="frame_000002.png"):
+        s.frame(2)
+    assert s.frame(1).left.shape == (1080, 1920)
