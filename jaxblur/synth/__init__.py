@@ -70,6 +70,21 @@ from .scene import (
     path_bbox,
     wide_rig,
 )
+from .sequence import (
+    MOTIONS,
+    SEQUENCE_FILES,
+    TRAJECTORY_COLUMNS,
+    ExposurePath,
+    RotatingDisc,
+    VibratingBeam,
+    draw_beam,
+    draw_disc,
+    exposure_paths,
+    mode_shape,
+    motion_from_truth,
+    sequence_motion,
+    synthesize_sequence,
+)
 
 __all__ = [
     "HelicalPath",
@@ -114,4 +129,17 @@ __all__ = [
     "RigidOffset",
     "RIG_EYE_MM",
     "SIGHTLINE_LATERAL",
+    "RotatingDisc",
+    "VibratingBeam",
+    "ExposurePath",
+    "draw_disc",
+    "draw_beam",
+    "mode_shape",
+    "exposure_paths",
+    "sequence_motion",
+    "motion_from_truth",
+    "synthesize_sequence",
+    "MOTIONS",
+    "SEQUENCE_FILES",
+    "TRAJECTORY_COLUMNS",
 ]
