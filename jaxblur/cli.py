@@ -435,6 +435,8 @@ def _run_demo(args) -> int:
 
 # ----------------------------------------------------------------------------- synth
 def _run_synth(args) -> int:
+    if args.frames is not None or _sequence_flags(args):
+        return _run_synth_sequence(args)
     from .synth import CAPTURE_FILES, synthesize
 
     truth = synthesize(
@@ -442,7 +444,7 @@ def _run_synth(args) -> int:
         seed=args.seed,
         blur_px=args.blur,
         moments=args.moments,
-        n_targets=args.targets,
+        n_targets=1 if args.targets is None else args.targets,
         bits=args.bits,
         polarity=args.polarity,
         noise_sigma=args.noise,
@@ -455,6 +457,73 @@ def _run_synth(args) -> int:
         f"{len(truth['targets'])} {truth['polarity']} dot(s), blur {blurs} px, "
         f"{truth['moments']} moments, {truth['bits']}-bit, noise σ {truth['noise_sigma']:g} "
         f"gray levels, seed {truth['seed']}{', hints' if args.hints else ''}"
+    )
+    return 0
+
+
+# The flags that describe a sequence; each needs --frames.
+_SEQUENCE_FLAGS = {
+    "frame_rate": "--frame-rate",
+    "exposure": "--exposure",
+    "motion": "--motion",
+    "first": "--first",
+}
+
+
+def _sequence_flags(args) -> list[str]:
+    return [flag for key, flag in _SEQUENCE_FLAGS.items() if getattr(args, key) is not None]
+
+
+def _check_sequence_arguments(args) -> None:
+    """The usage errors argparse cannot see flag by flag (exit 2, as argparse's own)."""
+    error = args.synth_parser.error
+    if args.frames is None:
+        error(f"{', '.join(_sequence_flags(args))}: only with --frames (a sequence)")
+    needed = {"--frame-rate": args.frame_rate, "--exposure": args.exposure}
+    missing = [flag for flag, value in needed.items() if value is None]
+    if missing:
+        error(f"--frames needs {' and '.join(missing)}")
+    if args.hints:
+        error("--hints: not with --frames (a sequence's capture.json has no hints)")
+    period = 1.0 / args.frame_rate
+    if args.exposure > period * (1.0 + 1e-9):
+        error(
+            f"--exposure {args.exposure:g} s is longer than the frame period "
+            f"1/--frame-rate = {period:g} s"
+        )
+
+
+def _run_synth_sequence(args) -> int:
+    _check_sequence_arguments(args)
+    from .synth import SEQUENCE_FILES, synthesize_sequence
+
+    truth = synthesize_sequence(
+        args.out,
+        seed=args.seed,
+        blur_px=args.blur,
+        frames=args.frames,
+        frame_rate_hz=args.frame_rate,
+        exposure_s=args.exposure,
+        motion=args.motion or "disc",
+        n_markers=3 if args.targets is None else args.targets,
+        moments=args.moments,
+        first=args.first or 0,
+        bits=args.bits,
+        polarity=args.polarity,
+        noise_sigma=args.noise,
+        psf_sigma_px=args.psf,
+    )
+    first, count = truth["first"], truth["count"]
+    print(
+        f"wrote {args.out}/ ({', '.join(SEQUENCE_FILES)}, cam0/ and cam1/: frames "
+        f"{first:06d}–{first + count - 1:06d})"
+    )
+    blurs = [t["blur_px"] for f in truth["frames"] for t in f["targets"]]
+    print(
+        f"{len(truth['markers'])} {truth['polarity']} markers on a {truth['motion']}, "
+        f"{count} frames at {truth['frame_rate_hz']:g} Hz, exposure {truth['exposure_s']:g} s, "
+        f"blur {min(blurs):.1f}–{max(blurs):.1f} px, {truth['moments']} moments, "
+        f"{truth['bits']}-bit, noise σ {truth['noise_sigma']:g} gray levels, seed {truth['seed']}"
     )
     return 0
 
@@ -484,9 +553,9 @@ def _add_synth_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--targets",
         type=_positive_int,
-        default=1,
+        default=None,
         metavar="K",
-        help="number of dots (default: %(default)s)",
+        help="number of dots (default: 1; with --frames, markers on the part, default: 3)",
     )
     p.add_argument(
         "--bits", type=int, choices=(8, 16), default=8, help="bit depth (default: %(default)s)"
@@ -516,7 +585,46 @@ def _add_synth_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="write per-dot hints in capture.json (default: none, every dot is found)",
     )
-    p.set_defaults(func=_run_synth)
+    seq = p.add_argument_group(
+        "sequence",
+        "with --frames, a stereo video of markers on one moving part (cam0/, cam1/, "
+        "truth_trajectories.csv); --frame-rate and --exposure are then required",
+    )
+    seq.add_argument(
+        "--frames",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="write a sequence of N frames (default: a single pair)",
+    )
+    seq.add_argument(
+        "--frame-rate",
+        type=_positive_float,
+        default=None,
+        metavar="HZ",
+        help="frames per second (required with --frames)",
+    )
+    seq.add_argument(
+        "--exposure",
+        type=_positive_float,
+        default=None,
+        metavar="S",
+        help="exposure of each frame, seconds, at most 1/--frame-rate (required with --frames)",
+    )
+    seq.add_argument(
+        "--motion",
+        choices=("disc", "beam"),
+        default=None,
+        help="a spinning disc or a vibrating cantilever (default: disc)",
+    )
+    seq.add_argument(
+        "--first",
+        type=_count,
+        default=None,
+        metavar="K",
+        help="number of the first frame, in its files' names (default: 0)",
+    )
+    p.set_defaults(func=_run_synth, synth_parser=p)
 
 
 # ----------------------------------------------------------------------------- parser
