@@ -591,8 +591,9 @@ def sequence_motion(
     scaled so that the largest blur (the extent of a marker centre's image in the left
     camera during one exposure) over the sequence's frames and markers is `blur_px`.
 
-    The disc's spin rate is scaled, so its outermost marker blurs by `blur_px` in every
-    frame and the inner ones by less, in proportion to their orbits; the beam's amplitude,
+    The disc's spin rate is scaled, so its outermost marker blurs by about `blur_px` in
+    every frame (exactly where the tilted disc brings it nearest the cameras) and the inner
+    ones by less, in proportion to their orbits; the beam's amplitude,
     so its free-end marker blurs by `blur_px` at the fastest frame, the others (and every
     marker near the turning points) by less. Motions are redrawn until, in every frame,
     each marker's image lies ≥ `border_px` inside both images and the markers' streaks
@@ -727,8 +728,14 @@ def synthesize_sequence(
             f"`moments={moments}` and `n_markers={n_markers}` must be ≥ 1, `first={first}` ≥ 0"
         )
     _check_timing(frames, frame_rate_hz, exposure_s)
-    if not psf_sigma_px >= 0:
-        raise ValueError(f"`psf_sigma_px={psf_sigma_px}` must be ≥ 0")
+    if not (psf_sigma_px >= 0 and noise_sigma >= 0):
+        raise ValueError(
+            f"`psf_sigma_px={psf_sigma_px}` and `noise_sigma={noise_sigma}` must be ≥ 0"
+        )
+    if time_samples < 1 or supersample < 1:
+        raise ValueError(
+            f"`time_samples={time_samples}` and `supersample={supersample}` must be ≥ 1"
+        )
     bg, con, scale = gray_levels(bits, polarity, background, contrast)  # refuse bad levels
     out = Path(out_folder)
     _check_empty_destination(out)
