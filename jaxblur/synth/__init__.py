@@ -22,10 +22,22 @@ motion along the line of sight, tumbling arcs), a wide distorting lens (`wide_ri
 dots placed off the image centre (`place_off_centre`), 12-bit data with a saturated core
 (`synthesize(bits=12)`), and touching pairs of dots on one part (`synthesize(pair_mm=)`).
 
+Sequences (`sequence`): several markers on one moving part over many frames of a stereo
+high-speed video, for the fit of sequences. The part is a disc spinning about its tilted
+normal (`RotatingDisc`) or a cantilever vibrating in its first bending mode with a twist
+(`VibratingBeam`): a continuous pose of time in seconds with its analytic velocity.
+`synthesize_sequence` renders each frame's exposure window of it with the same renderer
+(one crop per marker, frame and camera) and writes cam0/frame_%06d.png,
+cam1/frame_%06d.png, a capture.json with a "sequence" entry, truth.json (every frame's
+per-moment poses, times and velocities) and truth_trajectories.csv (docs/formats.md,
+"Synthetic sequences"); `jaxblur synth --frames` is its command line. Rendering dominates:
+40 frames of 3 markers take ≈ 30–40 s on 2 CPU cores at the default fidelity.
+
 The package's files: `scene` (the rigs, the helical paths, their images), `families` (the
 other path families), `placement` (random paths placed in view and scaled to a blur, touching
 pairs), `hifi` (the renderer, gray levels and noise), `capture` (`synthesize`: folders with
-truth). Every public name is importable from `jaxblur.synth`.
+truth), `sequence` (the moving parts, `synthesize_sequence`). Every public name is
+importable from `jaxblur.synth`.
 """
 
 from .capture import CAPTURE_FILES, synthesize
