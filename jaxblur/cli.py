@@ -357,7 +357,7 @@ def _barrier(name: str, count: int) -> None:
 
 def _run_fit_sequence(args) -> int:
     from .io import CaptureError, load_sequence
-    from .sequence import fit_sequence, link_sequence
+    from .sequence import finish_sequence, fit_sequence
 
     for flag, value in (("--left", args.left), ("--right", args.right), ("--csv", args.csv)):
         if value is not None:
@@ -407,7 +407,7 @@ def _run_fit_sequence(args) -> int:
             skipped += json.loads(p.read_text())["skipped_frames"]
         for i in range(count):
             (out_dir / f".skipped_frames.{i}.json").unlink(missing_ok=True)
-    summary = link_sequence(seq, out_dir, skipped_frames=skipped)
+    summary = finish_sequence(seq, out_dir, settings, skipped_frames=skipped, shapes=run.shapes)
     n_dots, good = summary["dot_frames"], summary["good"]
     print(
         f"wrote {out_dir}/: {summary['frames_fitted']} frame files, trajectories.csv of "

@@ -122,6 +122,9 @@ def target_dict(f: FittedTarget) -> dict:
         # Each camera's fitted PSF variance (px², σ² of a Gaussian; 0: held sharp).
         "psf_var_px2": np.asarray(res.photometry)[:, 2].tolist(),
         "crlb_mm": float(res.crlb_mm),
+        # Akaike's criterion of the fit kept (χ² + 2 × free parameters): lower is better,
+        # between fits of the same crops and noise model.
+        "aic": float(res.aic),
         "seconds": float(f.seconds),
         "flags": list(f.target.flags),
         "crops_px": [list(map(int, b)) for b in f.boxes],

@@ -41,9 +41,9 @@ from typing import Any
 import numpy as np
 
 from .io import FrameError, SequenceCapture, write_csv, write_result
-from .pipeline import Settings, fit_capture
+from .pipeline import Settings, fit_capture, refit_dot
 from .prepare import Shapes, prepare_capture
-from .result import result_dict, rig_hash, settings_dict
+from .result import result_dict, rig_hash, settings_dict, target_dict
 
 __all__ = [
     "TRAJECTORY_COLUMNS",
@@ -54,6 +54,9 @@ __all__ = [
     "probe_shapes",
     "fit_sequence",
     "link_sequence",
+    "continuity_start",
+    "repair_sequence",
+    "finish_sequence",
 ]
 
 logger = logging.getLogger("jaxblur")
@@ -96,6 +99,11 @@ class LinkSettings:
     # The joins' uncertainty floor (mm): what the path models cannot say about the motion
     # between exposures.
     join_floor_mm: float = 0.01
+    # A dot whose every join to its track's neighbours exceeds this χ² (3 degrees of
+    # freedom; joins of good fits measured at 2–10) does not continue its marker's motion:
+    # fitted again from the path its neighbours predict (`repair_sequence`), else suspect
+    # ("discontinuous").
+    discontinuous_chi2: float = 50.0
 
 
 def frame_path(out_dir: str | Path, frame: int) -> Path:
@@ -432,7 +440,7 @@ def _directions(track: list[_Dot], period_s: float, exposure_s: float, link: Lin
     `max_missing` + 1 apart)."""
     n = len(track)
     if n == 1:
-        return [False], [False]
+        return [False], [False], [[]]
     # join[j][x][y]: χ² from dot j in order x to dot j+1 in order y.
     join = np.zeros((n - 1, 2, 2))
     for j in range(n - 1):
@@ -450,7 +458,10 @@ def _directions(track: list[_Dot], period_s: float, exposure_s: float, link: Lin
     total = fwd + bwd  # the best total with dot j held in each order
     order = [bool(np.argmin(total[j])) for j in range(n)]
     resolved = [bool(abs(total[j, 1] - total[j, 0]) >= link.resolve_chi2) for j in range(n)]
-    return order, resolved
+    # Each dot's joins (to the previous and the next dot) in the orders chosen.
+    chosen = [float(join[j, int(order[j]), int(order[j + 1])]) for j in range(n - 1)]
+    joins = [chosen[max(j - 1, 0) : j + 1] for j in range(n)]
+    return order, resolved, joins
 
 
 def _reversed_moments(ms: list[dict]) -> list[dict]:
@@ -473,10 +484,12 @@ def link_sequence(
     link: LinkSettings | None = None,
     *,
     skipped_frames: Sequence[dict] = (),
+    repaired: Sequence[dict] = (),
 ) -> dict:
     """Link the frame files of a fitted sequence (`fit_sequence`) into tracks: rewrite each
     frame file with track ids and the chosen moment order, and write DIR/trajectories.csv,
-    DIR/skipped_frames.json and DIR/tracks.json. Returns tracks.json's content."""
+    DIR/skipped_frames.json and DIR/tracks.json (with `repaired`, `repair_sequence`'s
+    report, where the caller fitted dots again). Returns tracks.json's content."""
     link = LinkSettings() if link is None else link
     out_dir = Path(out_dir)
     period, exposure = 1.0 / seq.spec.frame_rate_hz, seq.spec.exposure_s
@@ -492,13 +505,17 @@ def link_sequence(
     dots = {k: _dots(k, results[k]) for k in frames}
     tracks, events = _track(frames, dots, period, exposure, link)
     rows: list[dict] = []
+    flagged: list[dict] = []
     summary_tracks = []
     flips = {}
     n_resolved = 0
+    discontinuous = {}
     for tid, track in enumerate(tracks):
-        order, resolved = _directions(track, period, exposure, link)
-        for d, rev, res in zip(track, order, resolved, strict=True):
+        order, resolved, joins = _directions(track, period, exposure, link)
+        for d, rev, res, js in zip(track, order, resolved, joins, strict=True):
             flips[(d.frame, d.index)] = (tid, rev, res)
+            if js and min(js) > link.discontinuous_chi2:
+                discontinuous[(d.frame, d.index)] = js
         seen = [d.frame for d in track]
         summary_tracks.append(
             {
@@ -524,6 +541,25 @@ def link_sequence(
                 tg["initial_moments"] = _reversed_moments(tg["initial_moments"])
             tg["direction"] = "resolved" if ok else "ambiguous"
             n_resolved += ok
+            # The continuity check is the sequence's: undo an earlier link's before judging.
+            tg["quality"] = tg.setdefault("frame_quality", tg["quality"])
+            tg["warnings"] = [w for w in tg["warnings"] if w["code"] != "discontinuous"]
+            if (k, i) in discontinuous:
+                js = discontinuous[(k, i)]
+                tg["warnings"].append(
+                    {
+                        "code": "discontinuous",
+                        "message": "the path does not join its marker's paths in the "
+                        f"neighbouring frames (χ² {', '.join(f'{c:.0f}' for c in js)} over "
+                        f"the joins, > {link.discontinuous_chi2:g}): another basin of the "
+                        "fit, or another motion between the frames",
+                    }
+                )
+                if tg["quality"] == "good":
+                    tg["quality"] = "suspect"
+                flagged.append(
+                    {"frame": int(k), "id": tid, "detection": tg["detection"], "join_chi2": js}
+                )
             t0 = float(res["sequence"]["time_s"])
             for m_i, m in enumerate(tg["moments"]):
                 v = [None if x is None else x / exposure for x in (m.get("dD_dt_mm") or [None] * 3)]
@@ -561,9 +597,151 @@ def link_sequence(
         "dot_frames": n_dots,
         "good": int(good),
         "direction_resolved": int(n_resolved),
+        "discontinuous": flagged,
+        # `repair_sequence`'s report: the dots fitted again from their neighbours' path.
+        "repaired": list(repaired),
         "tracks": summary_tracks,
         "events": events,
         "link": dataclasses.asdict(link),
     }
     write_result(out_dir / "tracks.json", summary)
+    return summary
+
+
+# ----------------------------------------------------------------------------- repair
+def _end(tg: dict, last: bool):
+    """(position mm, velocity mm per exposure, rotation, t) of a linked dot's first or
+    last moment."""
+    m = tg["moments"][-1 if last else 0]
+    v = [0.0 if x is None else x for x in (m.get("dD_dt_mm") or [0.0] * 3)]
+    return np.array(m["D_mm"]), np.array(v), np.array(m["r_rad"]), float(m["t"])
+
+
+def continuity_start(
+    t: np.ndarray,
+    time_s: float,
+    exposure_s: float,
+    before: tuple[float, dict] | None,
+    after: tuple[float, dict] | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(r0, D0) at the moments t (fractions of an exposure starting at `time_s`) that a
+    marker's neighbouring frames predict: a cubic Hermite from the end of the dot `before`
+    (its exposure's start time, its linked result entry) to the start of the dot `after`,
+    matching their positions and velocities; from one side only, that side's end carried
+    on at its velocity. The tilt is blended likewise (held where one side only)."""
+    times = time_s + np.asarray(t) * exposure_s
+    if before is not None and after is not None:
+        (tb, a), (ta, b) = before, after
+        E, vE, rE, sE = _end(a, True)
+        S, vS, rS, sS = _end(b, False)
+        t0, t1 = tb + sE * exposure_s, ta + sS * exposure_s
+        h = t1 - t0
+        s = ((times - t0) / h)[:, None]
+        vE, vS = vE / exposure_s * h, vS / exposure_s * h  # per unit of s
+        D = (
+            (2 * s**3 - 3 * s**2 + 1) * E
+            + (s**3 - 2 * s**2 + s) * vE
+            + (-2 * s**3 + 3 * s**2) * S
+            + (s**3 - s**2) * vS
+        )
+        r = (1 - s) * rE + s * rS
+        return r, D
+    side, last = (before, True) if before is not None else (after, False)
+    tk, tg = side
+    P, v, r, sP = _end(tg, last)
+    dt = (times - (tk + sP * exposure_s))[:, None]
+    return np.broadcast_to(r, (len(times), 3)).copy(), P + v / exposure_s * dt
+
+
+def repair_sequence(
+    seq: SequenceCapture,
+    out_dir: str | Path,
+    settings: Settings,
+    flagged: Sequence[dict],
+    *,
+    shapes: Shapes | None = None,
+    aic_tie: float = 2.0,
+) -> list[dict]:
+    """Fit each flagged dot (`link_sequence`'s "discontinuous": frame, track id, detection)
+    again from the path its track's neighbouring frames predict (`continuity_start`), and
+    keep that fit in its frame file where its AIC is lower by more than `aic_tie`: the
+    neighbours only choose where the fit starts, the frame's own data decide. Returns one
+    {"frame", "id", "aic_gain", "kept"} a dot; link again afterwards."""
+    out_dir = Path(out_dir)
+    exposure = seq.spec.exposure_s
+    by_frame: dict[int, dict] = {}
+
+    def result(k: int) -> dict:
+        if k not in by_frame:
+            by_frame[k] = json.loads(frame_path(out_dir, k).read_text())
+        return by_frame[k]
+
+    frames = [k for k in seq.frames if frame_path(out_dir, k).is_file()]
+    report = []
+    for entry in flagged:
+        k, tid = int(entry["frame"]), entry["id"]
+
+        def neighbour(ks, tid=tid):
+            for j in ks:
+                for tg in result(j)["targets"]:
+                    if tg["id"] == tid:
+                        return float(result(j)["sequence"]["time_s"]), tg
+            return None
+
+        before = neighbour([j for j in reversed(frames) if j < k])
+        after = neighbour([j for j in frames if j > k])
+        res = result(k)
+        old = next(tg for tg in res["targets"] if tg["id"] == tid)
+        t = np.array([m["t"] for m in old["moments"]])
+        r0, D0 = continuity_start(t, float(res["sequence"]["time_s"]), exposure, before, after)
+        new = refit_dot(
+            seq.frame(k),
+            settings,
+            old["detection"],
+            r0,
+            D0,
+            gain=old.get("noise_gain"),
+            shapes=shapes,
+        )
+        old_aic = old.get("aic")
+        gain = None if new is None or old_aic is None else float(old_aic) - float(new.result.aic)
+        kept = gain is not None and gain > aic_tie
+        report.append({"frame": k, "id": tid, "aic_gain": gain, "kept": bool(kept)})
+        if kept:
+            d = target_dict(new)
+            d["warnings"].append(
+                {
+                    "code": "continuity_start",
+                    "message": "fitted again from the path its marker's neighbouring frames "
+                    f"predict, which explains the crops better (AIC lower by {gain:.1f})",
+                }
+            )
+            d["seconds"] = float(old["seconds"]) + d["seconds"]
+            d["id"], d["detection"] = tid, old["detection"]
+            res["targets"] = [d if tg is old else tg for tg in res["targets"]]
+            write_result(frame_path(out_dir, k), res)
+    return report
+
+
+def finish_sequence(
+    seq: SequenceCapture,
+    out_dir: str | Path,
+    settings: Settings | None = None,
+    link: LinkSettings | None = None,
+    *,
+    skipped_frames: Sequence[dict] = (),
+    shapes: Shapes | None = None,
+) -> dict:
+    """After `fit_sequence`: link the frames (`link_sequence`); where a dot does not join
+    its marker's neighbours, fit it again from their path (`repair_sequence`) and link
+    again. Returns tracks.json's content."""
+    settings = Settings() if settings is None else settings
+    summary = link_sequence(seq, out_dir, link, skipped_frames=skipped_frames)
+    if summary["discontinuous"]:
+        n = len(summary["discontinuous"])
+        logger.info("%d dot(s) do not join their marker's neighbours: fitting them again", n)
+        fixed = repair_sequence(seq, out_dir, settings, summary["discontinuous"], shapes=shapes)
+        summary = link_sequence(seq, out_dir, link, skipped_frames=skipped_frames, repaired=fixed)
+        kept = sum(r["kept"] for r in fixed)
+        logger.info("%d of %d kept the fit from the neighbours' path", kept, n)
     return summary
