@@ -461,7 +461,13 @@ def _directions(track: list[_Dot], period_s: float, exposure_s: float, link: Lin
     # Each dot's joins (to the previous and the next dot) in the orders chosen.
     chosen = [float(join[j, int(order[j]), int(order[j + 1])]) for j in range(n - 1)]
     joins = [chosen[max(j - 1, 0) : j + 1] for j in range(n)]
-    return order, resolved, joins
+    bad = [min(js) > link.discontinuous_chi2 for js in joins]
+    # A track's first or last dot whose one join is bad is not to blame where its
+    # neighbour's other join is bad too (that neighbour is the odd one out).
+    odd = [
+        bad[j] and not (j in (0, n - 1) and n > 2 and bad[1 if j == 0 else n - 2]) for j in range(n)
+    ]
+    return order, resolved, [js if o else [] for js, o in zip(joins, odd, strict=True)]
 
 
 def _reversed_moments(ms: list[dict]) -> list[dict]:
@@ -514,7 +520,7 @@ def link_sequence(
         order, resolved, joins = _directions(track, period, exposure, link)
         for d, rev, res, js in zip(track, order, resolved, joins, strict=True):
             flips[(d.frame, d.index)] = (tid, rev, res)
-            if js and min(js) > link.discontinuous_chi2:
+            if js:  # the joins of a dot that does not continue its track; else empty
                 discontinuous[(d.frame, d.index)] = js
         seen = [d.frame for d in track]
         summary_tracks.append(
@@ -543,7 +549,7 @@ def link_sequence(
             n_resolved += ok
             # The continuity check is the sequence's: undo an earlier link's before judging.
             tg["quality"] = tg.setdefault("frame_quality", tg["quality"])
-            tg["warnings"] = [w for w in tg["warnings"] if w["code"] != "discontinuous"]
+            tg["warnings"] = [w for w in tg.get("warnings", []) if w["code"] != "discontinuous"]
             if (k, i) in discontinuous:
                 js = discontinuous[(k, i)]
                 tg["warnings"].append(

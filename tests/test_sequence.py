@@ -94,7 +94,10 @@ def test_trajectories_follow_the_truth_with_one_id_a_marker(sequence):
             key=lambda m: np.linalg.norm(
                 xyz
                 - np.array(
-                    [float(true[(m, int(first["frame"]), int(first["moment"]))][c]) for c in ("x_mm", "y_mm", "z_mm")]
+                    [
+                        float(true[(m, int(first["frame"]), int(first["moment"]))][c])
+                        for c in ("x_mm", "y_mm", "z_mm")
+                    ]
                 )
             ),
         )
@@ -114,7 +117,12 @@ def test_trajectories_follow_the_truth_with_one_id_a_marker(sequence):
     # mm) or the path's length (~3 mm); the bound is ~0.02 mm.
     assert np.mean(errors) < 2.0 * np.mean(bounds), (np.mean(errors), np.mean(bounds))
     assert np.mean(verr) < 2.0 * np.mean(vbound), (np.mean(verr), np.mean(vbound))
-    speed = np.mean([np.linalg.norm([float(r[c]) for c in ("vx_mm_s", "vy_mm_s", "vz_mm_s")]) for r in true_rows])
+    speed = np.mean(
+        [
+            np.linalg.norm([float(r[c]) for c in ("vx_mm_s", "vy_mm_s", "vz_mm_s")])
+            for r in true_rows
+        ]
+    )
     assert np.mean(verr) < 0.1 * speed
 
 
@@ -144,9 +152,26 @@ def test_two_processes_share_the_frames_and_get_the_same_paths(sequence):
     env = dict(os.environ, JAXBLUR_CACHE_DIR=str(cache))
     procs = [
         subprocess.Popen(
-            [sys.executable, "-m", "jaxblur", "fit", str(seq), "--out", str(out), "-q",
-             "--processes", "2", "--process-id", str(i), "--coordinator", address],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+            [
+                sys.executable,
+                "-m",
+                "jaxblur",
+                "fit",
+                str(seq),
+                "--out",
+                str(out),
+                "-q",
+                "--processes",
+                "2",
+                "--process-id",
+                str(i),
+                "--coordinator",
+                address,
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
         )  # fmt: skip
         for i in range(2)
     ]

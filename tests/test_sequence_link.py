@@ -198,3 +198,44 @@ def test_a_still_dot_is_ambiguous(tmp_path):
     assert summary["direction_resolved"] == 0
     res = json.loads(frame_path(tmp_path, FIRST + 1).read_text())
     assert res["targets"][0]["direction"] == "ambiguous"
+
+
+def test_a_path_that_does_not_join_its_neighbours_is_suspect(tmp_path):
+    """One frame's path moved 1 mm off the marker's motion (what a fit in another basin
+    gives): that dot, and neither its neighbours nor the track's ends, is flagged
+    "discontinuous" and suspect; linking again gives the same files."""
+    t = moment_times(N)
+    for k in range(FIRST, FIRST + 5):
+        D, V = _disc(0, (k - FIRST) / RATE + t * EXPOSURE)
+        if k == FIRST + 2:
+            D = D + np.array([1.0, 0.0, 0.0])
+        moments = [
+            {
+                "t": float(t[i]),
+                "D_mm": D[i].tolist(),
+                "r_rad": [0.0, 0.0, 0.0],
+                "D_sd_mm": [SD] * 3,
+                "dD_dt_mm": (V[i] * EXPOSURE).tolist(),
+                "dD_dt_sd_mm": [5 * SD] * 3,
+            }
+            for i in range(N)
+        ]
+        dot = {"id": 0, "quality": "good", "warnings": [], "moments": moments,
+               "initial_moments": moments}  # fmt: skip
+        write_result(frame_path(tmp_path, k), _frame_result(k, [dot]))
+    seq = SimpleNamespace(
+        frames=tuple(range(FIRST, FIRST + 5)),
+        spec=SimpleNamespace(frame_rate_hz=RATE, exposure_s=EXPOSURE),
+    )
+    summary = link_sequence(seq, tmp_path)
+    assert [d["frame"] for d in summary["discontinuous"]] == [FIRST + 2]
+    files = {k: json.loads(frame_path(tmp_path, k).read_text()) for k in seq.frames}
+    for k, res in files.items():
+        tg = res["targets"][0]
+        codes = [w["code"] for w in tg["warnings"]]
+        assert (k == FIRST + 2) == ("discontinuous" in codes), (k, codes)
+        assert tg["quality"] == ("suspect" if k == FIRST + 2 else "good")
+        assert tg["frame_quality"] == "good"
+    again = link_sequence(seq, tmp_path)
+    assert again["discontinuous"] == summary["discontinuous"]
+    assert {k: json.loads(frame_path(tmp_path, k).read_text()) for k in seq.frames} == files
