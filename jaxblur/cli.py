@@ -338,6 +338,12 @@ def _distributed(args) -> tuple[int, int]:
     --processes > 1."""
     if args.processes <= 1:
         return 0, 1
+    if args.process_id >= args.processes:
+        from .io import CaptureError
+
+        raise CaptureError(
+            f"--process-id {args.process_id} must be below --processes {args.processes}"
+        )
     import jax
 
     jax.distributed.initialize(
@@ -368,13 +374,14 @@ def _run_fit_sequence(args) -> int:
     out_dir = args.out or (args.capture / "results")
     if out_dir.exists() and not out_dir.is_dir():
         raise CaptureError(f"{out_dir}: --out of a sequence is a folder, and this is a file")
+    # Before anything touches JAX: jax.distributed must start before its backend does.
+    index, count = _distributed(args)
     seq = load_sequence(
         args.capture,
         calibration=args.calibration,
         channel=args.channel,
         saturation=args.saturation,
     )
-    index, count = _distributed(args)
     mine = list(seq.frames[index::count])
     settings = _settings(args)
     on_frame, bar = _frame_progress(not args.quiet, len(mine))
