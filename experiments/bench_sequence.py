@@ -273,7 +273,8 @@ def main(argv: list[str] | None = None) -> dict:
         "motion": args.motion,
         "dots_per_s": mean("dots_per_s_two_processes") if not args.no_two else None,
         "dots_per_s_dot_by_dot": mean("dots_per_s_dot_by_dot"),
-        "compile_s": mean("compile_s"),
+        # The first seed's: the later ones reuse its compiled fit (one process).
+        "compile_s": rows[0]["compile_s"],
         "direction_resolved": mean("direction_resolved"),
         "id_swaps": int(sum(r["id_swaps"] for r in rows)),
         "path_ratio": mean("path_ratio"),

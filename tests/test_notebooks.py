@@ -28,6 +28,7 @@ NAMES = [
     "02_sweep_relaxation.ipynb",
     "03_gradient_check.ipynb",
     "04_your_own_rig.ipynb",
+    "05_sequence.ipynb",
 ]
 # A code cell that draws: it must have stored an image.
 _PLOTS = re.compile(r"show_crops\(|plot_\w+\(|display\(Image|^fig$", re.MULTILINE)
