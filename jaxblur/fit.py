@@ -756,13 +756,15 @@ def pad_batch(tree: PyTree, pad: int) -> PyTree:
 
 
 def shard(problems: FitProblem, devices=None) -> tuple[FitProblem, int]:
-    """A stacked batch split over `devices` (default: all of `jax.devices()`, across hosts
-    when `jax.distributed` is initialised) along axis 0 with a `NamedSharding`, padded to
-    a multiple of the device count (`pad_batch`). Returns (the sharded batch, the padding
-    to drop from its results)."""
+    """A stacked batch split over `devices` (default: this process's, `jax.local_devices()`)
+    along axis 0 with a `NamedSharding`, padded to a multiple of the device count
+    (`pad_batch`). Returns (the sharded batch, the padding to drop from its results).
+    Across hosts (`jax.distributed`) each process fits its own dots (a sequence's frames
+    are shared out by process): the search's control flow differs from dot to dot, so the
+    processes cannot run one program in lockstep."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-    devices = list(jax.devices() if devices is None else devices)
+    devices = list(jax.local_devices() if devices is None else devices)
     pad = (-jax.tree.leaves(problems)[0].shape[0]) % len(devices)
     mesh = Mesh(np.array(devices), ("batch",))
     sharding = NamedSharding(mesh, PartitionSpec("batch"))

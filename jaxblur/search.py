@@ -333,8 +333,8 @@ def fit_batch(
     devices=None,
 ) -> FitResult:
     """`solve` on a stacked batch of problems (`fit.stack_problems`), vmapped and sharded
-    over `devices` (`fit.shard`; default all of `jax.devices()`); `best` a stacked result
-    of the same batch."""
+    over `devices` (`fit.shard`; default this process's, `jax.local_devices()`); `best` a
+    stacked result of the same batch."""
     b = jax.tree.leaves(problems)[0].shape[0]
     problems, pad = shard(problems, devices)
     best = None if best is None else pad_batch(best, pad)
