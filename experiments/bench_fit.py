@@ -34,6 +34,14 @@ workers (threads for a dot's starts) and vs_one_worker (the 1-worker time / the 
 vs_scipy and vs_generic (time ratios against "block"; with scipy capped, as in --quick,
 vs_scipy is a lower bound), vs_jaxopt (jaxopt / default time), per-method rows. Goals:
 ≤ 0.5 s a dot after compilation, compile ≤ 30 s, ≤ 25 steps, ≥ 20× scipy.
+
+Without --quick (or with --runs) also: first_run_s and cached_run_s (`jaxblur fit` on the
+bench's capture in a fresh process, with an empty compile cache and then with it warm),
+median_s_per_dot (Table 1's dots: one canonical dot at 3, 10 and 30 px of blur, seeds
+0 … --set-seeds − 1, each timed on its second fit), compile_count (XLA compilations of the
+first of those captures) and compile_count_second (of a second one at the same blur).
+Goals of the run-level keys: ≤ 25 s first, ≤ 8 s cached, ≤ 0.25 s a dot, 0 compilations
+on a second capture of the same kind.
 """
 
 from __future__ import annotations
@@ -41,6 +49,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -196,6 +207,54 @@ class NumpyModel:
         return np.concatenate(out)
 
 
+# ----------------------------------------------------------------------------- runs
+def cli_runs(folder: Path, cache: Path) -> dict:
+    """`jaxblur fit` as a user runs it, each a fresh process: with an empty compile cache
+    (first_run_s), then again with the cache that run filled (cached_run_s); wall times."""
+    env = dict(os.environ, JAXBLUR_CACHE_DIR=str(cache))
+    out = {}
+    for key in ("first_run_s", "cached_run_s"):
+        t0 = time.perf_counter()
+        p = subprocess.run(
+            [sys.executable, "-m", "jaxblur", "fit", str(folder), "--out",
+             str(folder / f"{key}.json"), "-q"],
+            capture_output=True, text=True, env=env,
+        )  # fmt: skip
+        out[key] = time.perf_counter() - t0
+        if p.returncode not in (0, 1):
+            raise RuntimeError(f"jaxblur fit failed ({p.returncode}): {p.stderr[-2000:]}")
+    return out
+
+
+def dot_set(folder: Path, blurs, seeds) -> dict:
+    """Table 1's captures (one canonical dot each, at each blur and seed): each fitted
+    twice in this process; the second fit's `seconds` is the dot's time after compilation.
+    compile_count: the XLA compilations of the first capture's fit; compile_count_second:
+    those of a second capture at the same blur (another seed: a capture of the same kind)."""
+    from jaxblur import Settings, compile_count, fit_capture
+
+    times, compiles = [], {}
+    for blur in blurs:
+        for seed in seeds:
+            cap_dir = folder / f"b{blur:g}_s{seed}"
+            synthesize(cap_dir, seed=seed, blur_px=blur, n_targets=1)
+            cap = load_capture(cap_dir)
+            c0 = compile_count()
+            fit_capture(cap, Settings())
+            compiles[(blur, seed)] = compile_count() - c0
+            fitted, _ = fit_capture(cap, Settings())
+            times += [float(f.seconds) for f in fitted]
+    first = (blurs[0], seeds[0])
+    second = (blurs[0], seeds[1]) if len(seeds) > 1 else None
+    return {
+        "median_s_per_dot": float(np.median(times)),
+        "dots_timed": len(times),
+        "compile_count": compiles[first],
+        "compile_count_second": None if second is None else compiles[second],
+        "compile_counts": {f"{b:g}px seed {s}": n for (b, s), n in compiles.items()},
+    }
+
+
 # ----------------------------------------------------------------------------- timing
 def _timed(f, *args):
     t0 = time.perf_counter()
@@ -212,7 +271,17 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--fit-dots", type=int, default=None, help="dots fitted (default: all)")
     ap.add_argument("--scipy-max-nfev", type=int, default=None, help="cap scipy's iterations")
     ap.add_argument("--quick", action="store_true", help="1 dot fitted, 6 px, 8 moments, capped")
+    ap.add_argument(
+        "--runs",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="also time `jaxblur fit` in fresh processes, and Table 1's dot set "
+        "(default: on, off with --quick)",
+    )
+    ap.add_argument("--set-seeds", type=int, default=3, help="seeds per blur of the dot set")
     args = ap.parse_args(argv)
+    if args.runs is None:
+        args.runs = not args.quick
     if args.quick:
         # The scene of tests/test_fit.py (its second dot only sets the common crop size), so
         # that in a test session the default fits are already compiled.
@@ -226,10 +295,18 @@ def main(argv: list[str] | None = None) -> dict:
             "WARNING: JAX's persistent compilation cache is on "
             f"({jax.config.jax_compilation_cache_dir}): compile_s may be loads from it"
         )
+    runs_figures = {}
     with tempfile.TemporaryDirectory() as tmp:
         truths, probs, S, size, prep = canonical_problems(
             Path(tmp) / "cap", args.seed, args.blur, args.moments, args.targets
         )
+        if args.runs:
+            # Before anything here compiles: the runs are separate processes anyway.
+            runs_figures.update(cli_runs(Path(tmp) / "cap", Path(tmp) / "cache"))
+            print(
+                f"jaxblur fit, a fresh process: {runs_figures['first_run_s']:.1f} s with an "
+                f"empty compile cache, {runs_figures['cached_run_s']:.1f} s with it warm"
+            )
     k = len(truths) if args.fit_dots is None else min(args.fit_dots, len(truths))
     truths = truths[:k]
     probs = {name: ps[:k] for name, ps in probs.items()}
@@ -377,6 +454,17 @@ def main(argv: list[str] | None = None) -> dict:
             "backend": jax.default_backend(),
         },
     }
+    if args.runs:
+        with tempfile.TemporaryDirectory() as tmp:
+            runs_figures.update(dot_set(Path(tmp), (3.0, 10.0, 30.0), tuple(range(args.set_seeds))))
+        print(
+            f"Table 1's dots: median {runs_figures['median_s_per_dot']:.3f} s a dot after "
+            f"compilation ({runs_figures['dots_timed']} dots); compilations: "
+            f"{runs_figures['compile_count']} for the first capture, "
+            f"{runs_figures['compile_count_second']} for a second of the same kind"
+        )
+    figures.update(runs_figures)
+    figures["machine"] = f"{os.cpu_count()} CPU cores, {jax.default_backend()}"
     print(json.dumps(figures))
     return figures
 

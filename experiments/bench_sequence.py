@@ -131,7 +131,31 @@ def score(seq_dir: Path, out_dir: Path) -> dict:
         "velocity_ratio": float(np.mean(verr) / np.mean(vbound)),
         "quality": quality,
         "good_beyond_3x": int(good_beyond_3),
+        "join_gain": join_gain(rows),
     }
+
+
+def join_gain(rows: list[dict]) -> float:
+    """What a joint fit of consecutive frames with continuity as a prior could gain, at
+    most, where it gains most: at each frame's first moment, the ratio of its own sd to
+    the sd after fusing it with the previous frame's last moment carried across the gap
+    (position sd and, times half the gap, both velocity sds; the motion's jerk over the
+    gap, which adds to the carried sd, left out). Mean over the joins, per axis."""
+    by = {}
+    for r in rows:
+        by.setdefault((int(r["id"]), int(r["frame"])), []).append(r)
+    gains = []
+    for (tid, k), fr in by.items():
+        prev = by.get((tid, k - 1))
+        if prev is None:
+            continue
+        a, b = prev[-1], fr[0]
+        gap = float(b["time_s"]) - float(a["time_s"])  # last moment to first: the gap
+        s_own = _vec(b, SD)
+        s_pred2 = _vec(a, SD) ** 2 + (0.5 * gap) ** 2 * (_vec(a, VSD) ** 2 + _vec(b, VSD) ** 2)
+        fused = 1.0 / np.sqrt(1.0 / s_own**2 + 1.0 / s_pred2)
+        gains.append(np.mean(s_own / fused))
+    return float(np.mean(gains)) if gains else float("nan")
 
 
 def _free_port() -> int:
@@ -207,11 +231,13 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--moments", type=int, default=16)
     ap.add_argument("--rss", type=int, nargs="*", default=[], help="frame counts for peak RSS")
     ap.add_argument("--no-two", action="store_true", help="skip the two-process run")
+    ap.add_argument("--keep", type=Path, default=None, help="keep the sequences and outputs here")
     args = ap.parse_args(argv)
     exposure = args.exposure or 0.5 / args.rate
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
+        tmp = Path(tmp) if args.keep is None else args.keep
+        tmp.mkdir(parents=True, exist_ok=True)
         cache = tmp / "cache"
         jaxblur.enable_compile_cache(cache)
         for seed in args.seeds:

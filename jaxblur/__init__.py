@@ -17,6 +17,11 @@ __version__ = "0.1.0"
 # Each public name and the module that defines it.
 _NAMES = {
     "enable_compile_cache": "_config",
+    "compile_count": "_config",
+    "load_sequence": "io",
+    "SequenceCapture": "io",
+    "fit_sequence": "sequence",
+    "finish_sequence": "sequence",
     "Camera": "camera",
     "StereoRig": "camera",
     "distort": "camera",
@@ -78,6 +83,7 @@ _SUBMODULES = (
     "result",
     "rotation",
     "search",
+    "sequence",
     "synth",
 )
 
@@ -96,16 +102,21 @@ __all__ = [
     "Plan",
     "PreparedCapture",
     "SearchSettings",
+    "SequenceCapture",
     "Settings",
     "StereoRig",
     "blur_degree",
+    "compile_count",
     "distort",
     "enable_compile_cache",
     "euler_to_matrix",
     "fit_batch",
     "fit_capture",
+    "finish_sequence",
+    "fit_sequence",
     "load_calibration",
     "load_capture",
+    "load_sequence",
     "make_path_model",
     "make_ray_grid",
     "matrix_to_euler",
@@ -143,14 +154,16 @@ def __dir__() -> list[str]:
 
 
 if TYPE_CHECKING:  # pragma: no cover - for type checkers and editors
-    from ._config import enable_compile_cache
+    from ._config import compile_count, enable_compile_cache
     from .camera import Camera, StereoRig, distort, undistort
     from .fit import FitConfig, FitProblem, FitResult, stack_problems
     from .io import (
         Capture,
         CaptureError,
+        SequenceCapture,
         load_calibration,
         load_capture,
+        load_sequence,
         save_calibration,
         write_capture,
         write_result,
@@ -168,3 +181,4 @@ if TYPE_CHECKING:  # pragma: no cover - for type checkers and editors
         rodrigues_to_matrix,
     )
     from .search import Plan, SearchSettings, fit_batch, solve
+    from .sequence import finish_sequence, fit_sequence

@@ -66,3 +66,29 @@ def enable_compile_cache(folder: str | os.PathLike | None = None) -> Path | None
     # this call (in this process), make it decide again.
     compilation_cache.reset_cache()
     return folder
+
+
+_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+_CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
+_compiles = [0, False]  # the count, whether the listeners are installed
+
+
+def compile_count() -> int:
+    """The executables XLA has compiled in this process since the first call (0 then):
+    jax.monitoring's backend-compile events, less the persistent cache's hits, which
+    report as compile events too. For benchmarks and for `fit_sequence`'s report."""
+    if not _compiles[1]:
+        import jax.monitoring
+
+        def on_duration(name: str, _secs: float, **_kw) -> None:
+            if name == _COMPILE_EVENT:
+                _compiles[0] += 1
+
+        def on_event(name: str, **_kw) -> None:
+            if name == _CACHE_HIT_EVENT:
+                _compiles[0] -= 1
+
+        jax.monitoring.register_event_duration_secs_listener(on_duration)
+        jax.monitoring.register_event_listener(on_event)
+        _compiles[1] = True
+    return _compiles[0]

@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from ._config import compile_count
 from .io import FrameError, SequenceCapture, write_csv, write_result
 from .pipeline import Settings, fit_capture, refit_dot
 from .prepare import Shapes, prepare_capture
@@ -104,6 +105,18 @@ class LinkSettings:
     # fitted again from the path its neighbours predict (`repair_sequence`), else suspect
     # ("discontinuous").
     discontinuous_chi2: float = 50.0
+    # A dot between two neighbours whose path lies, on average over its moments, further
+    # than this many standard deviations (its own and the prediction's, in quadrature, with
+    # `join_floor_mm`) from the path the neighbours predict (a cubic through their ends and
+    # velocities: within µm of a disc's or a beam's motion across two gaps) is
+    # discontinuous too: this catches a fit whose own large sd hides its bad joins.
+    bridge_sigmas: float = 5.0
+    # A dot whose position sd (mean over its moments) exceeds this multiple of its track's
+    # median is fitted again from its neighbours' path too (`repair_sequence`; kept only
+    # where the AIC prefers it, and not judged otherwise): along a smooth motion the bound
+    # changes slowly, and a fit in another basin (a polynomial of high degree where the
+    # motion is an arc) has a bound 6–8× its neighbours' (measured on synthetic discs).
+    outlier_sd: float = 3.0
 
 
 def frame_path(out_dir: str | Path, frame: int) -> Path:
@@ -140,33 +153,6 @@ class SequenceRun:
     compile_count: int = 0
     compiles_after_first: int = 0
     seconds: float = 0.0
-
-
-class _Compiles:
-    """Counts the executables XLA compiles while installed: jax.monitoring's backend-compile
-    events, less the persistent cache's hits (which report as compile events too)."""
-
-    COMPILE = "/jax/core/compile/backend_compile_duration"
-    HIT = "/jax/compilation_cache/cache_hits"
-    count = 0
-    _installed = False
-
-    @classmethod
-    def install(cls) -> None:
-        if not cls._installed:
-            import jax.monitoring
-
-            def on_duration(name: str, _secs: float, **_kw) -> None:
-                if name == cls.COMPILE:
-                    cls.count += 1
-
-            def on_event(name: str, **_kw) -> None:
-                if name == cls.HIT:
-                    cls.count -= 1
-
-            jax.monitoring.register_event_duration_secs_listener(on_duration)
-            jax.monitoring.register_event_listener(on_event)
-            cls._installed = True
 
 
 def probe_shapes(
@@ -244,8 +230,7 @@ def fit_sequence(
     frames = list(seq.frames if frames is None else frames)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    _Compiles.install()
-    c0, t0 = _Compiles.count, time.perf_counter()
+    c0, t0 = compile_count(), time.perf_counter()
     wanted = settings_dict(settings)
     rig = rig_hash(seq.rig)
     run = SequenceRun()
@@ -262,7 +247,7 @@ def fit_sequence(
     c_first = None
     for k in todo:
         done = len(run.fitted) + len(run.resumed) + len(run.skipped) + 1
-        c_k, t_k = _Compiles.count, time.perf_counter()
+        c_k, t_k = compile_count(), time.perf_counter()
         try:
             cap = seq.frame(k)
         except FrameError as err:
@@ -287,7 +272,7 @@ def fit_sequence(
         write_result(frame_path(out_dir, k), result)
         run.fitted.append(k)
         if c_first is None:
-            c_first = _Compiles.count
+            c_first = compile_count()
         on_frame(
             FrameEvent(
                 "fitted",
@@ -296,11 +281,11 @@ def fit_sequence(
                 len(frames),
                 dots=len(fitted),
                 seconds=time.perf_counter() - t_k,
-                compiled=_Compiles.count - c_k,
+                compiled=compile_count() - c_k,
             )
         )
-    run.compile_count = _Compiles.count - c0
-    run.compiles_after_first = 0 if c_first is None else _Compiles.count - c_first
+    run.compile_count = compile_count() - c0
+    run.compiles_after_first = 0 if c_first is None else compile_count() - c_first
     run.seconds = time.perf_counter() - t0
     return run
 
@@ -434,13 +419,48 @@ def _join_chi2(
     return float(np.sum(miss**2 / var))
 
 
+def _hermite(E, vE, tE, S, vS, tS, times):
+    """The cubic from (E, vE) at tE to (S, vS) at tS (positions mm, velocities mm/s),
+    evaluated at `times` (s)."""
+    h = tS - tE
+    s = ((np.asarray(times) - tE) / h)[:, None]
+    return (
+        (2 * s**3 - 3 * s**2 + 1) * E
+        + (s**3 - 2 * s**2 + s) * (vE * h)
+        + (-2 * s**3 + 3 * s**2) * S
+        + (s**3 - s**2) * (vS * h)
+    )
+
+
+def _bridge(
+    a: _Dot, ra: bool, d: _Dot, b: _Dot, rb: bool, period_s: float, exposure_s: float, link
+) -> tuple[float, float]:
+    """(mean distance in mm of dot d's path, in its better order, from the cubic its
+    neighbours a and b predict; that distance over its standard deviation)."""
+    *_, E, vE, var_E, vvar_E = _ends(a, ra, exposure_s)
+    S, vS, var_S, vvar_S, *_ = _ends(b, rb, exposure_s)
+    tE = a.frame * period_s + a.t[-1] * exposure_s
+    tS = b.frame * period_s + b.t[0] * exposure_s
+    P = _hermite(E, vE, tE, S, vS, tS, d.frame * period_s + d.t * exposure_s)
+    miss = min(float(np.mean(np.linalg.norm(D - P, axis=-1))) for D in (d.D, d.D[::-1]))
+    h = tS - tE
+    var = (
+        0.5 * np.sum(var_E + var_S)
+        + (h / 8.0) ** 2 * np.sum(vvar_E + vvar_S)
+        + float(np.mean(np.sum(d.D_sd**2, axis=-1)))
+        + link.join_floor_mm**2
+    )
+    sd = float(np.sqrt(var)) if np.isfinite(var) else link.join_floor_mm
+    return miss, miss / sd
+
+
 def _directions(track: list[_Dot], period_s: float, exposure_s: float, link: LinkSettings):
     """Each dot's order (True: reversed) and whether it is resolved, by Viterbi over the
     two orders of each frame along the track (joins only between frames at most
     `max_missing` + 1 apart)."""
     n = len(track)
     if n == 1:
-        return [False], [False], [[]]
+        return [False], [False], [None]
     # join[j][x][y]: χ² from dot j in order x to dot j+1 in order y.
     join = np.zeros((n - 1, 2, 2))
     for j in range(n - 1):
@@ -464,10 +484,27 @@ def _directions(track: list[_Dot], period_s: float, exposure_s: float, link: Lin
     bad = [min(js) > link.discontinuous_chi2 for js in joins]
     # A track's first or last dot whose one join is bad is not to blame where its
     # neighbour's other join is bad too (that neighbour is the odd one out).
+    bridges = [None] * n
+    for j in range(1, n - 1):
+        bridges[j] = _bridge(
+            track[j - 1], order[j - 1], track[j], track[j + 1], order[j + 1], period_s,
+            exposure_s, link,
+        )  # fmt: skip
+    off = [b is not None and b[1] > link.bridge_sigmas for b in bridges]
     odd = [
-        bad[j] and not (j in (0, n - 1) and n > 2 and bad[1 if j == 0 else n - 2]) for j in range(n)
+        off[j] or (bad[j] and not (j in (0, n - 1) and n > 2 and bad[1 if j == 0 else n - 2]))
+        for j in range(n)
     ]
-    return order, resolved, [js if o else [] for js, o in zip(joins, odd, strict=True)]
+    return (
+        order,
+        resolved,
+        [
+            {"join_chi2": joins[j], "bridge_mm": None if bridges[j] is None else bridges[j][0]}
+            if odd[j]
+            else None
+            for j in range(n)
+        ],
+    )
 
 
 def _reversed_moments(ms: list[dict]) -> list[dict]:
@@ -516,11 +553,19 @@ def link_sequence(
     flips = {}
     n_resolved = 0
     discontinuous = {}
+    outliers: list[dict] = []
     for tid, track in enumerate(tracks):
+        sds = [float(np.mean(np.linalg.norm(d.D_sd, axis=-1))) for d in track]
+        typical = float(np.nanmedian(sds)) if len(track) >= 3 else np.nan
+        for d, sd in zip(track, sds, strict=True):
+            if sd > link.outlier_sd * typical:
+                outliers.append(
+                    {"frame": int(d.frame), "id": tid, "index": d.index, "sd_ratio": sd / typical}
+                )
         order, resolved, joins = _directions(track, period, exposure, link)
         for d, rev, res, js in zip(track, order, resolved, joins, strict=True):
             flips[(d.frame, d.index)] = (tid, rev, res)
-            if js:  # the joins of a dot that does not continue its track; else empty
+            if js is not None:  # a dot that does not continue its track
                 discontinuous[(d.frame, d.index)] = js
         seen = [d.frame for d in track]
         summary_tracks.append(
@@ -551,21 +596,21 @@ def link_sequence(
             tg["quality"] = tg.setdefault("frame_quality", tg["quality"])
             tg["warnings"] = [w for w in tg.get("warnings", []) if w["code"] != "discontinuous"]
             if (k, i) in discontinuous:
-                js = discontinuous[(k, i)]
+                why = discontinuous[(k, i)]
+                chi2 = ", ".join(f"{c:.0f}" for c in why["join_chi2"])
+                bridge = why["bridge_mm"]
+                apart = "" if bridge is None else f", {bridge:.3g} mm from the path they predict"
                 tg["warnings"].append(
                     {
                         "code": "discontinuous",
-                        "message": "the path does not join its marker's paths in the "
-                        f"neighbouring frames (χ² {', '.join(f'{c:.0f}' for c in js)} over "
-                        f"the joins, > {link.discontinuous_chi2:g}): another basin of the "
-                        "fit, or another motion between the frames",
+                        "message": "the path does not continue its marker's paths in the "
+                        f"neighbouring frames (χ² {chi2} over the joins{apart}): another "
+                        "basin of the fit, or another motion between the frames",
                     }
                 )
                 if tg["quality"] == "good":
                     tg["quality"] = "suspect"
-                flagged.append(
-                    {"frame": int(k), "id": tid, "detection": tg["detection"], "join_chi2": js}
-                )
+                flagged.append({"frame": int(k), "id": tid, "detection": tg["detection"], **why})
             t0 = float(res["sequence"]["time_s"])
             for m_i, m in enumerate(tg["moments"]):
                 v = [None if x is None else x / exposure for x in (m.get("dD_dt_mm") or [None] * 3)]
@@ -604,6 +649,13 @@ def link_sequence(
         "good": int(good),
         "direction_resolved": int(n_resolved),
         "discontinuous": flagged,
+        # Dots whose sd is far above their track's (`LinkSettings.outlier_sd`): worth a
+        # refit from their neighbours' path, not a doubt on their own.
+        "sd_outliers": [
+            {k: v for k, v in o.items() if k != "index"}
+            | {"detection": results[o["frame"]]["targets"][o["index"]].get("detection")}
+            for o in outliers
+        ],
         # `repair_sequence`'s report: the dots fitted again from their neighbours' path.
         "repaired": list(repaired),
         "tracks": summary_tracks,
@@ -743,10 +795,15 @@ def finish_sequence(
     again. Returns tracks.json's content."""
     settings = Settings() if settings is None else settings
     summary = link_sequence(seq, out_dir, link, skipped_frames=skipped_frames)
-    if summary["discontinuous"]:
-        n = len(summary["discontinuous"])
-        logger.info("%d dot(s) do not join their marker's neighbours: fitting them again", n)
-        fixed = repair_sequence(seq, out_dir, settings, summary["discontinuous"], shapes=shapes)
+    todo = {(d["frame"], d["id"]): d for d in summary["sd_outliers"] + summary["discontinuous"]}
+    if todo:
+        n = len(todo)
+        logger.info(
+            "%d dot(s) do not continue their marker's motion or are far less certain than its "
+            "other frames: fitting them again from the path their neighbours predict",
+            n,
+        )
+        fixed = repair_sequence(seq, out_dir, settings, list(todo.values()), shapes=shapes)
         summary = link_sequence(seq, out_dir, link, skipped_frames=skipped_frames, repaired=fixed)
         kept = sum(r["kept"] for r in fixed)
         logger.info("%d of %d kept the fit from the neighbours' path", kept, n)
