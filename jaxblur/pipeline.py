@@ -363,36 +363,39 @@ def refit_dot(
     capture: Capture,
     settings: Settings,
     detection: int | str | float,
-    r0: np.ndarray,
-    D0: np.ndarray,
+    starts: list[tuple[np.ndarray, np.ndarray]],
     *,
     gain: float | None = None,
     shapes: Shapes | None = None,
-) -> FittedTarget | None:
+) -> list[FittedTarget] | None:
     """The dot `detection` (its id in `fit_capture`'s results) of a capture fitted again,
-    through every stage (degrees, arc, PSF, bound), from the start (r0, D0) instead of the
-    search's starts, and judged as `fit_capture` judges (`quality`, `warnings`). None where
-    the capture has no such dot. A sequence uses it to try the path that a marker's
-    neighbouring frames predict (`sequence.repair_sequence`); the caller keeps whichever
-    fit has the lower AIC."""
+    through every stage (degrees, arc, PSF, bound), from each start (r0, D0) of `starts`
+    instead of the search's starts, each judged as `fit_capture` judges (`quality`,
+    `warnings`). None where the capture has no such dot. The fits share one problem (crops,
+    noise model, `shapes`), so their AICs compare: a sequence fits a dot from the path
+    that its marker's neighbouring frames predict and from its own path, and keeps the
+    lower AIC (`sequence.repair_sequence`)."""
     prep = prepare_capture(
         capture, settings.fit, moments=settings.moments, gain=gain, shapes=shapes
     )
     if detection not in prep.ids:
         return None
     k = prep.ids.index(detection)
-    t0 = time.perf_counter()
-    problem = prep.problem_for(k, np.asarray(r0), np.asarray(D0))
-    r = one_by_one(prep.config, settings.search)([problem], Plan(), None)[0]
-    r = dataclasses.replace(r, r0=prep.problems[k].r0, D0=prep.problems[k].D0)
-    f = FittedTarget(
-        prep.ids[k],
-        prep.targets[k],
-        prep.boxes[k],
-        r,
-        time.perf_counter() - t0,
-        model_name(prep.config, r),
-        gain,
-    )
-    quality, notes = _verdict(prep, f, prep.problems[k], settings)
-    return dataclasses.replace(f, quality=quality, warnings=notes)
+    out = []
+    for r0, D0 in starts:
+        t0 = time.perf_counter()
+        problem = prep.problem_for(k, np.asarray(r0), np.asarray(D0))
+        r = one_by_one(prep.config, settings.search)([problem], Plan(), None)[0]
+        r = dataclasses.replace(r, r0=prep.problems[k].r0, D0=prep.problems[k].D0)
+        f = FittedTarget(
+            prep.ids[k],
+            prep.targets[k],
+            prep.boxes[k],
+            r,
+            time.perf_counter() - t0,
+            model_name(prep.config, r),
+            gain,
+        )
+        quality, notes = _verdict(prep, f, prep.problems[k], settings)
+        out.append(dataclasses.replace(f, quality=quality, warnings=notes))
+    return out

@@ -752,17 +752,24 @@ def repair_sequence(
         old = next(tg for tg in res["targets"] if tg["id"] == tid)
         t = np.array([m["t"] for m in old["moments"]])
         r0, D0 = continuity_start(t, float(res["sequence"]["time_s"]), exposure, before, after)
-        new = refit_dot(
+        own = (
+            np.array([m["r_rad"] for m in old["moments"]]),
+            np.array([m["D_mm"] for m in old["moments"]]),
+        )
+        # At least the crops the frame was fitted at (a sequence's shapes can have grown
+        # since), and its own path refitted beside the new start: two AICs of one problem.
+        w, h = old["crops_px"][0][2:4]
+        crop = Shapes((int(w), int(h)), shapes.sizes) if shapes is not None else None
+        fits = refit_dot(
             seq.frame(k),
             settings,
             old["detection"],
-            r0,
-            D0,
+            [(r0, D0), own],
             gain=old.get("noise_gain"),
-            shapes=shapes,
+            shapes=crop,
         )
-        old_aic = old.get("aic")
-        gain = None if new is None or old_aic is None else float(old_aic) - float(new.result.aic)
+        new, again = (None, None) if fits is None else fits
+        gain = None if new is None else float(again.result.aic) - float(new.result.aic)
         kept = gain is not None and gain > aic_tie
         report.append({"frame": k, "id": tid, "aic_gain": gain, "kept": bool(kept)})
         if kept:
