@@ -354,11 +354,31 @@ def _distributed(args) -> tuple[int, int]:
     return jax.process_index(), jax.process_count()
 
 
-def _barrier(name: str, count: int) -> None:
-    if count > 1:
-        from jax.experimental import multihost_utils
+# A process waits this long for the others to finish their frames (a day: a long
+# sequence's share can take hours).
+_PEERS_TIMEOUT_MS = 24 * 3600 * 1000
 
-        multihost_utils.sync_global_devices(name)
+
+def _gather_skipped(skipped: list[dict], index: int, count: int) -> list[dict]:
+    """Every process's skipped frames, on process 0, once all have finished (through the
+    jax.distributed coordinator's key-value store and barrier: no collective, so a process
+    may wait for hours while the others fit)."""
+    if count == 1:
+        return skipped
+    import json
+
+    # JAX's own multi-host checkpointing waits on this client the same way.
+    from jax._src import distributed
+
+    client = distributed.global_state.client
+    client.key_value_set(f"jaxblur/skipped/{index}", json.dumps(skipped))
+    client.wait_at_barrier("jaxblur/frames-fitted", timeout_in_ms=_PEERS_TIMEOUT_MS)
+    if index != 0:
+        return []
+    out = []
+    for i in range(count):
+        out += json.loads(client.blocking_key_value_get(f"jaxblur/skipped/{i}", 60_000))
+    return out
 
 
 def _run_fit_sequence(args) -> int:
@@ -397,23 +417,9 @@ def _run_fit_sequence(args) -> int:
     )
     print(msg if count == 1 else f"process {index}/{count}: {msg}")
     # Every process writes the frames it was given; the first links them all.
-    if count > 1:
-        skipped_path = out_dir / f".skipped_frames.{index}.json"
-        from .io import write_result
-
-        write_result(skipped_path, {"skipped_frames": run.skipped})
-    _barrier("jaxblur-frames-fitted", count)
+    skipped = _gather_skipped(list(run.skipped), index, count)
     if index != 0:
         return EXIT_OK
-    skipped = list(run.skipped)
-    if count > 1:
-        import json
-
-        for i in range(1, count):
-            p = out_dir / f".skipped_frames.{i}.json"
-            skipped += json.loads(p.read_text())["skipped_frames"]
-        for i in range(count):
-            (out_dir / f".skipped_frames.{i}.json").unlink(missing_ok=True)
     summary = finish_sequence(seq, out_dir, settings, skipped_frames=skipped, shapes=run.shapes)
     n_dots, good = summary["dot_frames"], summary["good"]
     print(
