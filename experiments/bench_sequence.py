@@ -14,16 +14,20 @@ linking, the continuity check and its refits), and scored against truth_trajecto
 - quality: good / suspect / failed, and the good dots beyond 3× their bound.
 
 Throughput: the dots fitted per second after the first frame (which compiles), in one
-process (the search's starts in threads), and with the frames shared by two processes
-(`--processes 2`, `jax.distributed` on 127.0.0.1, one CPU device each) from the compile
-cache the first run filled. The in-process vmapped batch (`Settings(batch=True)`) is not
-timed: on 2 CPU cores its compilation alone takes more than 6 minutes for 3 dots.
+process (the search's starts in threads: dots_per_s_dot_by_dot); and, on the first seed,
+`jaxblur fit` from the compile cache the first run filled, in one process (two threads for
+a dot's starts) and with the frames shared by two processes (`--processes 2`,
+`jax.distributed` on 127.0.0.1, one CPU device and one thread each): dots per second of
+wall time, process start and loading included. The in-process vmapped batch
+(`Settings(batch=True)`) is not timed: on 2 CPU cores its compilation alone takes more than
+6 minutes for 3 dots.
 `--rss 40 200`: peak RSS of `jaxblur fit` on sequences of that many frames (one marker).
 
     python experiments/bench_sequence.py                       # 3 seeds, 40 frames, disc
     python experiments/bench_sequence.py --seeds 0 --frames 8  # a quick look
 
-The last line is one JSON object: dots_per_s (two processes), dots_per_s_dot_by_dot (one),
+The last line is one JSON object: dots_per_s (two processes), dots_per_s_cli_one_process,
+dots_per_s_dot_by_dot (in process, after compilation),
 compile_s, frames, direction_resolved (share of moving dot-frames), id_swaps, path_ratio,
 velocity_ratio, and per-seed rows.
 """
@@ -164,42 +168,31 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def two_processes(seq_dir: Path, out_dir: Path, cache: Path) -> tuple[float, int]:
-    """(wall seconds, frames fitted) of `jaxblur fit --processes 2` on localhost."""
+def cli_wall(seq_dir: Path, out_dir: Path, cache: Path, processes: int, workers: int) -> float:
+    """Wall seconds of `jaxblur fit SEQ` in `processes` processes (`--processes`, on
+    localhost), each with `workers` threads for a dot's starts, from the compile cache."""
     env = dict(os.environ, JAXBLUR_CACHE_DIR=str(cache))
     address = f"127.0.0.1:{_free_port()}"
+    command = [sys.executable, "-m", "jaxblur", "fit", str(seq_dir), "--out", str(out_dir)]
+    command += ["-q", "--workers", str(workers), "--processes", str(processes)]
+    command += ["--coordinator", address]
     t0 = time.perf_counter()
     procs = [
         subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "jaxblur",
-                "fit",
-                str(seq_dir),
-                "--out",
-                str(out_dir),
-                "-q",
-                "--processes",
-                "2",
-                "--process-id",
-                str(i),
-                "--coordinator",
-                address,
-            ],
+            command + ["--process-id", str(i)],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
             env=env,
-        )  # fmt: skip
-        for i in range(2)
+        )
+        for i in range(processes)
     ]
     outs = [p.communicate() for p in procs]
     wall = time.perf_counter() - t0
-    fitted = sum(
-        int(m.group(1)) for o, _ in outs for m in [re.search(r"fitted (\d+) frames", o)] if m
-    )
-    return wall, fitted
+    for p, (_, err) in zip(procs, outs, strict=True):
+        if p.returncode not in (0, 1):
+            raise RuntimeError(f"jaxblur fit failed ({p.returncode}): {err[-2000:]}")
+    return wall
 
 
 def peak_rss_mb(seq_dir: Path, out_dir: Path, cache: Path) -> float:
@@ -273,10 +266,13 @@ def main(argv: list[str] | None = None) -> dict:
                 **score(seq_dir, out),
             }
             row["compile_s"] = row["first_frame_s"] - row["median_frame_s"]
-            if not args.no_two:
-                wall, n = two_processes(seq_dir, tmp / f"two{seed}", cache)
-                row["two_process_wall_s"] = wall
-                row["dots_per_s_two_processes"] = n * args.markers / wall
+            if not args.no_two and seed == args.seeds[0]:
+                # The command line from the warm cache: one process (two threads for a
+                # dot's starts) against two processes (one thread each), same frames.
+                for key, procs, workers in (("one", 1, 2), ("two", 2, 1)):
+                    wall = cli_wall(seq_dir, tmp / f"{key}{seed}", cache, procs, workers)
+                    row[f"cli_{key}_process_wall_s"] = wall
+                    row[f"dots_per_s_cli_{key}_process"] = summary["dot_frames"] / wall
             rows.append(row)
             print(json.dumps({k: v for k, v in row.items()}, default=float))
         rss = {}
@@ -297,7 +293,10 @@ def main(argv: list[str] | None = None) -> dict:
         "frames": args.frames,
         "markers": args.markers,
         "motion": args.motion,
-        "dots_per_s": mean("dots_per_s_two_processes") if not args.no_two else None,
+        "dots_per_s": None if args.no_two else rows[0]["dots_per_s_cli_two_process"],
+        "dots_per_s_cli_one_process": None
+        if args.no_two
+        else rows[0]["dots_per_s_cli_one_process"],
         "dots_per_s_dot_by_dot": mean("dots_per_s_dot_by_dot"),
         # The first seed's: the later ones reuse its compiled fit (one process).
         "compile_s": rows[0]["compile_s"],
