@@ -228,3 +228,37 @@ def test_bad_sequences_name_the_key_before_any_fit(sequence, tmp_path):
     with pytest.raises(FrameError, match="frame_000002.png"):
         s.frame(2)
     assert s.frame(1).left.shape == (1080, 1920)
+
+
+def test_a_sequence_of_video_files_reads_as_its_frames(sequence, tmp_path):
+    """`sequence.left`/`right` naming video files (lossless FFV1 here): `first`/`count` are
+    frame indices, each frame reads back as the PNG it was made from, and a frame past the
+    video's end is a FrameError naming the file."""
+    import shutil
+
+    import cv2
+
+    _, seq, _, _, _ = sequence
+    folder = tmp_path / "video"
+    folder.mkdir()
+    shutil.copy(seq / "calibration.yaml", folder)
+    for cam in ("cam0", "cam1"):
+        first = cv2.imread(str(seq / cam / "frame_000000.png"), cv2.IMREAD_UNCHANGED)
+        h, w = first.shape
+        fourcc = cv2.VideoWriter_fourcc(*"FFV1")
+        out = cv2.VideoWriter(str(folder / f"{cam}.avi"), fourcc, 100, (w, h), isColor=False)
+        assert out.isOpened()
+        for k in range(LOST):  # frames 0 … 3 (frame 4 lost its right image)
+            out.write(cv2.imread(str(seq / cam / f"frame_{k:06d}.png"), cv2.IMREAD_UNCHANGED))
+        out.release()
+    cj = json.loads((seq / "capture.json").read_text())
+    cj["sequence"].update(left="cam0.avi", right="cam1.avi", first=1, count=4)
+    (folder / "capture.json").write_text(json.dumps(cj))
+    s = load_sequence(folder)
+    assert s.frames == (1, 2, 3, 4)
+    for k in (2, 1, 3):  # out of order: the reader seeks
+        png = cv2.imread(str(seq / "cam0" / f"frame_{k:06d}.png"), cv2.IMREAD_UNCHANGED)
+        np.testing.assert_array_equal(s.frame(k).left, png.astype(float))
+    assert s.time_s(3) == pytest.approx(2 / RATE)
+    with pytest.raises(FrameError, match="cam0.avi"):
+        s.frame(4)
