@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from ._config import compile_count
+from .detect import DetectionError
 from .io import FrameError, SequenceCapture, write_csv, write_result
 from .pipeline import Settings, fit_capture, refit_dot
 from .prepare import Shapes, prepare_capture
@@ -171,9 +172,9 @@ def probe_shapes(
     for k in pick:
         try:
             cap = seq.frame(k)
-        except FrameError:
+            prep = prepare_capture(cap, settings.fit, moments=settings.moments, build=False)
+        except (FrameError, DetectionError):
             continue
-        prep = prepare_capture(cap, settings.fit, moments=settings.moments, build=False)
         own = prep.shapes
         shapes = own if shapes is None else (shapes.union(own) if own is not None else shapes)
     return shapes
@@ -261,7 +262,13 @@ def fit_sequence(
             if event.stage == "compiling" and event.shapes is not None:
                 used.append(event.shapes)
 
-        fitted, skipped = fit_capture(cap, settings, on_dot=on_dot, shapes=shapes)
+        try:
+            fitted, skipped = fit_capture(cap, settings, on_dot=on_dot, shapes=shapes)
+        except DetectionError as err:
+            # No dot found or matched in this frame (markers out of view, a dark frame):
+            # a frame with nothing to fit, written as such, not the end of the run.
+            logger.warning("frame %d: %s", k, err)
+            fitted, skipped = [], [{"reason": str(err)}]
         if used and used[0] != shapes:
             # A frame that needs more than the probed frames did: the later frames keep
             # the larger shapes, so this costs one compilation, not one a frame.

@@ -230,6 +230,35 @@ def test_bad_sequences_name_the_key_before_any_fit(sequence, tmp_path):
     assert s.frame(1).left.shape == (1080, 1920)
 
 
+def test_a_frame_without_dots_is_written_empty_and_the_run_goes_on(sequence, tmp_path):
+    """A frame whose markers are out of view (here: blank images) has nothing to fit: its
+    file lists why, and the frames around it are fitted and linked."""
+    import shutil
+
+    import cv2
+
+    from jaxblur.sequence import finish_sequence, fit_sequence, frame_path
+
+    _, seq, _, _, _ = sequence
+    folder = tmp_path / "blank"
+    shutil.copytree(seq, folder)
+    blank = np.full((1080, 1920), 20, np.uint8)
+    for cam in ("cam0", "cam1"):
+        cv2.imwrite(str(folder / cam / "frame_000001.png"), blank)
+    cj = json.loads((folder / "capture.json").read_text())
+    cj["sequence"]["count"] = 3
+    (folder / "capture.json").write_text(json.dumps(cj))
+    s = load_sequence(folder)
+    out = tmp_path / "out"
+    run = fit_sequence(s, out)
+    assert run.fitted == [0, 1, 2] and not run.skipped
+    empty = json.loads(frame_path(out, 1).read_text())
+    assert empty["targets"] == [] and "no bright dot found" in empty["skipped"][0]["reason"]
+    summary = finish_sequence(s, out, shapes=run.shapes)
+    assert len(summary["tracks"]) == MARKERS  # each marker's track spans the empty frame
+    assert all(t["missing_frames"] == [1] for t in summary["tracks"])
+
+
 def test_a_sequence_of_video_files_reads_as_its_frames(sequence, tmp_path):
     """`sequence.left`/`right` naming video files (lossless FFV1 here): `first`/`count` are
     frame indices, each frame reads back as the PNG it was made from, and a frame past the
