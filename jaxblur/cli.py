@@ -382,18 +382,22 @@ def _gather_skipped(skipped: list[dict], index: int, count: int) -> list[dict]:
 
 
 def _run_fit_sequence(args) -> int:
-    from .io import CaptureError, load_sequence
+    from .io import CaptureError, check_output_path, load_sequence
     from .sequence import finish_sequence, fit_sequence
 
-    for flag, value in (("--left", args.left), ("--right", args.right), ("--csv", args.csv)):
+    flags = (("--left", args.left), ("--right", args.right), ("--csv", args.csv))
+    for flag, value in flags + (("--plot", args.plot or None),):
         if value is not None:
             raise CaptureError(
                 f"{flag}: {args.capture} is a sequence (capture.json's `sequence` names the "
-                "frames; its table is DIR/trajectories.csv)"
+                "frames; its table is DIR/trajectories.csv, and notebooks/05_sequence.ipynb "
+                "plots it)"
             )
     out_dir = args.out or (args.capture / "results")
     if out_dir.exists() and not out_dir.is_dir():
         raise CaptureError(f"{out_dir}: --out of a sequence is a folder, and this is a file")
+    # Checked before any fitting, as for a single pair.
+    check_output_path(out_dir / "trajectories.csv", "--out")
     # Before anything touches JAX: jax.distributed must start before its backend does.
     index, count = _distributed(args)
     seq = load_sequence(

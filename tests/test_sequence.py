@@ -291,3 +291,12 @@ def test_a_sequence_of_video_files_reads_as_its_frames(sequence, tmp_path):
     assert s.time_s(3) == pytest.approx(2 / RATE)
     with pytest.raises(FrameError, match="cam0.avi"):
         s.frame(4)
+
+
+def test_single_pair_flags_on_a_sequence_are_refused_by_name(sequence, capsys):
+    from jaxblur.cli import main
+
+    _, seq, _, _, _ = sequence
+    for flag in (["--plot"], ["--csv", "t.csv"], ["--left", "a.png"]):
+        assert main(["fit", str(seq), *flag]) == 3
+        assert f"{flag[0]}: " in capsys.readouterr().err
