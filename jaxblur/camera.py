@@ -307,6 +307,14 @@ class Camera(eqx.Module):
         """Z in the camera frame (mm): positive in front of the camera."""
         return self.world_to_camera(X)[..., 2]
 
+    def dot_radius_px(
+        self, radius_mm: float | Float[ArrayLike, ""], X: Float[ArrayLike, "*batch 3"]
+    ) -> Float[Array, "*batch"]:
+        """The image radius (px) of a dot of `radius_mm` at X facing this camera:
+        f · radius / depth, with f = √(fx · fy) (a dot seen θ from face on shrinks by cos θ
+        across its tilt axis only)."""
+        return jnp.sqrt(self.fx * self.fy) * radius_mm / self.depth(X)
+
     def undistort_pixels(
         self, uv: Float[ArrayLike, "*batch 2"], **kwargs
     ) -> tuple[Float[Array, "*batch 2"], Bool[Array, "*batch"]]:

@@ -479,11 +479,9 @@ def depths(rig: StereoRig, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _size_ratios(rig: StereoRig, bl: Blob, br: Blob, X, radius_mm: float) -> tuple[float, float]:
     """Measured / expected apparent radius in each image (1 for a dot facing the camera;
     cos θ for one seen θ from face on, whose image shrinks across its tilt axis).
-    Expected: f · radius_mm / depth."""
-    zl, zr = depths(rig, X)
-    fl = math.sqrt(float(rig.left.fx) * float(rig.left.fy))
-    fr = math.sqrt(float(rig.right.fx) * float(rig.right.fy))
-    return float(bl.radius_px / (fl * radius_mm / zl)), float(br.radius_px / (fr * radius_mm / zr))
+    Expected: `Camera.dot_radius_px`."""
+    expected = [float(cam.dot_radius_px(radius_mm, X)) for cam in rig.cameras]
+    return float(bl.radius_px / expected[0]), float(br.radius_px / expected[1])
 
 
 def _size_ratio(rig: StereoRig, bl: Blob, br: Blob, X, radius_mm: float | None) -> float:

@@ -119,13 +119,11 @@ def streak(problem: FitProblem, result: FitResult) -> Streak:
 def dot_radius_px(
     rig: StereoRig, radius_mm: float, D: Float[np.ndarray, "N 3"]
 ) -> tuple[float, float]:
-    """The dot's radius (px) in each camera at the path's mean position: f · radius / depth."""
+    """The dot's radius (px) in each camera at the path's mean position
+    (`Camera.dot_radius_px`)."""
     X = np.mean(np.asarray(D, dtype=float), axis=0)
-    out = []
-    for cam in rig.cameras:
-        f = float(np.sqrt(float(cam.fx) * float(cam.fy)))
-        out.append(f * float(radius_mm) / float(cam.depth(X)))
-    return out[0], out[1]
+    left, right = (float(cam.dot_radius_px(radius_mm, X)) for cam in rig.cameras)
+    return left, right
 
 
 class Peaks(NamedTuple):

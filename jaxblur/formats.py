@@ -24,6 +24,8 @@ from typing import Any
 __all__ = [
     "SCHEMA_VERSION",
     "CSV_COLUMNS",
+    "TRAJECTORY_COLUMNS",
+    "TRUTH_TRAJECTORY_COLUMNS",
     "CHANNELS",
     "SCHEMAS",
     "schema",
@@ -48,6 +50,32 @@ CSV_COLUMNS = (
     "ry_rad",
     "rz_rad",
     "quality",
+)
+# The columns of a sequence's trajectories.csv: one row a track, frame and moment.
+TRAJECTORY_COLUMNS = (
+    "id",
+    "frame",
+    "moment",
+    "time_s",
+    "x_mm",
+    "y_mm",
+    "z_mm",
+    "sd_x_mm",
+    "sd_y_mm",
+    "sd_z_mm",
+    "vx_mm_s",
+    "vy_mm_s",
+    "vz_mm_s",
+    "sd_vx_mm_s",
+    "sd_vy_mm_s",
+    "sd_vz_mm_s",
+    "quality",
+    "direction",
+)
+# A synthetic sequence's truth_trajectories.csv: the same rows without the fit's own
+# columns (uncertainties, quality, direction).
+TRUTH_TRAJECTORY_COLUMNS = tuple(
+    c for c in TRAJECTORY_COLUMNS if not c.startswith("sd_") and c not in ("quality", "direction")
 )
 # capture.json's "channel": how a colour image is read.
 CHANNELS = ("gray", "red", "green", "blue")

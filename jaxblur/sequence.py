@@ -42,6 +42,7 @@ import numpy as np
 
 from ._config import compile_count
 from .detect import DetectionError
+from .formats import TRAJECTORY_COLUMNS
 from .io import FrameError, SequenceCapture, write_csv, write_result
 from .pipeline import Settings, fit_capture, refit_dot
 from .prepare import Shapes, prepare_capture
@@ -62,27 +63,6 @@ __all__ = [
 ]
 
 logger = logging.getLogger("jaxblur")
-
-TRAJECTORY_COLUMNS = (
-    "id",
-    "frame",
-    "moment",
-    "time_s",
-    "x_mm",
-    "y_mm",
-    "z_mm",
-    "sd_x_mm",
-    "sd_y_mm",
-    "sd_z_mm",
-    "vx_mm_s",
-    "vy_mm_s",
-    "vz_mm_s",
-    "sd_vx_mm_s",
-    "sd_vy_mm_s",
-    "sd_vz_mm_s",
-    "quality",
-    "direction",
-)
 
 
 @dataclass(frozen=True)
@@ -700,17 +680,10 @@ def continuity_start(
         E, vE, rE, sE = _end(a, True)
         S, vS, rS, sS = _end(b, False)
         t0, t1 = tb + sE * exposure_s, ta + sS * exposure_s
-        h = t1 - t0
-        s = ((times - t0) / h)[:, None]
-        vE, vS = vE / exposure_s * h, vS / exposure_s * h  # per unit of s
-        D = (
-            (2 * s**3 - 3 * s**2 + 1) * E
-            + (s**3 - 2 * s**2 + s) * vE
-            + (-2 * s**3 + 3 * s**2) * S
-            + (s**3 - s**2) * vS
-        )
-        r = (1 - s) * rE + s * rS
-        return r, D
+        # The results' velocities are per exposure; the Hermite's are per second.
+        D = _hermite(E, vE / exposure_s, t0, S, vS / exposure_s, t1, times)
+        s = ((times - t0) / (t1 - t0))[:, None]
+        return (1 - s) * rE + s * rS, D
     side, last = (before, True) if before is not None else (after, False)
     tk, tg = side
     P, v, r, sP = _end(tg, last)

@@ -15,7 +15,7 @@ import pytest
 
 from jaxblur.io import write_result
 from jaxblur.render import moment_times
-from jaxblur.sequence import LinkSettings, frame_path, link_sequence
+from jaxblur.sequence import LinkSettings, continuity_start, frame_path, link_sequence
 
 RATE, EXPOSURE, N = 2000.0, 2.5e-4, 8
 FIRST, COUNT = 40, 12
@@ -239,3 +239,38 @@ def test_a_path_that_does_not_join_its_neighbours_is_suspect(tmp_path):
     again = link_sequence(seq, tmp_path)
     assert again["discontinuous"] == summary["discontinuous"]
     assert {k: json.loads(frame_path(tmp_path, k).read_text()) for k in seq.frames} == files
+
+
+def test_continuity_start_follows_a_constant_acceleration_across_the_gap():
+    """The start a missing frame's neighbours predict (`continuity_start`): the cubic
+    Hermite between the end of the frame before and the start of the frame after, from
+    their positions and velocities (per exposure in result.json), is exact for a motion of
+    constant acceleration; the tilt goes linearly from one end's to the other's."""
+    x0, v0, acc = np.array([1.0, -2.0, 800.0]), np.array([3000.0, -500.0, 800.0]), 4e6
+
+    def at(time_s):
+        time_s = np.asarray(time_s)[..., None]
+        return x0 + v0 * time_s + 0.5 * acc * time_s**2, v0 + acc * time_s
+
+    t = np.asarray(moment_times(N))
+    period = 1.0 / RATE
+
+    def entry(frame, r):
+        D, V = at(frame * period + t * EXPOSURE)
+        moments = [
+            {"t": float(ti), "D_mm": list(d), "r_rad": list(r), "dD_dt_mm": list(v * EXPOSURE)}
+            for ti, d, v in zip(t, D, V, strict=True)
+        ]
+        return (frame * period, {"moments": moments})
+
+    r0, r2 = np.array([0.1, 0.0, 0.0]), np.array([0.3, -0.2, 0.0])
+    r, D = continuity_start(t, period, EXPOSURE, entry(0, r0), entry(2, r2))
+    assert np.allclose(D, at(period + t * EXPOSURE)[0], atol=1e-9)
+    s = (period + t * EXPOSURE - t[-1] * EXPOSURE) / (
+        2 * period + t[0] * EXPOSURE - t[-1] * EXPOSURE
+    )
+    assert np.allclose(r, (1 - s)[:, None] * r0 + s[:, None] * r2)
+    # One side only: carried on at its end's velocity (exact for constant velocity).
+    _, D1 = continuity_start(t, period, EXPOSURE, entry(0, r0), None)
+    E, vE = at(t[-1] * EXPOSURE)
+    assert np.allclose(D1, E + vE * (period + t * EXPOSURE - t[-1] * EXPOSURE)[:, None])

@@ -163,7 +163,7 @@ def test_trajectory_csv_is_the_truth(written):
     folder, truth = written
     with open(folder / "truth_trajectories.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
-    assert tuple(rows[0]) == synth.TRAJECTORY_COLUMNS
+    assert tuple(rows[0]) == synth.TRUTH_TRAJECTORY_COLUMNS
     n = truth["moments"]
     assert len(rows) == truth["count"] * len(truth["markers"]) * n
     for row in rows[:: n - 1]:

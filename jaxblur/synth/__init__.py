@@ -85,7 +85,7 @@ from .scene import (
 from .sequence import (
     MOTIONS,
     SEQUENCE_FILES,
-    TRAJECTORY_COLUMNS,
+    TRUTH_TRAJECTORY_COLUMNS,
     ExposurePath,
     RotatingDisc,
     VibratingBeam,
@@ -153,5 +153,5 @@ __all__ = [
     "synthesize_sequence",
     "MOTIONS",
     "SEQUENCE_FILES",
-    "TRAJECTORY_COLUMNS",
+    "TRUTH_TRAJECTORY_COLUMNS",
 ]

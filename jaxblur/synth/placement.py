@@ -44,7 +44,8 @@ DrawShape = Callable[[np.random.Generator], eqx.Module]
 Place = Callable[[np.random.Generator, StereoRig], Float[ArrayLike, "3"]]
 
 
-def _inside(bbox, size, margin) -> bool:
+def bbox_inside(bbox, size, margin) -> bool:
+    """Whether a box (u0, v0, u1, v1) lies `margin` px or more inside an image of `size`."""
     return (
         bbox[0] >= margin
         and bbox[1] >= margin
@@ -171,7 +172,7 @@ def random_path(
         )
         bl = path_bbox(rig.left, path, radius_mm)
         br = path_bbox(rig.right, path, radius_mm)
-        if not (_inside(bl, size, border_px) and _inside(br, size, border_px)):
+        if not (bbox_inside(bl, size, border_px) and bbox_inside(br, size, border_px)):
             continue
         if any(_overlap(bl, a, gap_px) or _overlap(br, b, gap_px) for a, b in avoid_boxes):
             continue
@@ -295,7 +296,7 @@ def random_pair(
             )
             bl = path_bbox(rig.left, second, radius_mm)
             br = path_bbox(rig.right, second, radius_mm)
-            if not (_inside(bl, size, border_px) and _inside(br, size, border_px)):
+            if not (bbox_inside(bl, size, border_px) and bbox_inside(br, size, border_px)):
                 continue
             if any(_overlap(bl, p, gap_px) or _overlap(br, q, gap_px) for p, q in avoid_boxes):
                 continue

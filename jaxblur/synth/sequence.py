@@ -37,11 +37,12 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from ..camera import StereoRig
+from ..formats import TRUTH_TRAJECTORY_COLUMNS
 from ..io import save_calibration, write_csv, write_result
 from ..render import moment_times
 from ..rotation import normal_to_euler
 from .hifi import add_noise, crop_box, gray_levels, render_path_crop
-from .placement import streak_gap_px
+from .placement import bbox_inside, streak_gap_px
 from .scene import (
     DEPTH_MM,
     IMAGE_SIZE,
@@ -59,7 +60,7 @@ __all__ = [
     "ExposurePath",
     "MOTIONS",
     "SEQUENCE_FILES",
-    "TRAJECTORY_COLUMNS",
+    "TRUTH_TRAJECTORY_COLUMNS",
     "draw_disc",
     "draw_beam",
     "exposure_paths",
@@ -72,18 +73,6 @@ __all__ = [
 MOTIONS = ("disc", "beam")
 # What `synthesize_sequence` writes beside the image folders cam0/ and cam1/.
 SEQUENCE_FILES = ("calibration.yaml", "capture.json", "truth.json", "truth_trajectories.csv")
-TRAJECTORY_COLUMNS = (
-    "id",
-    "frame",
-    "moment",
-    "time_s",
-    "x_mm",
-    "y_mm",
-    "z_mm",
-    "vx_mm_s",
-    "vy_mm_s",
-    "vz_mm_s",
-)
 LEFT_PATTERN, RIGHT_PATTERN = "cam0/frame_%06d.png", "cam1/frame_%06d.png"
 
 # Where the canonical cameras' views overlap best at the canonical depth: the right camera
@@ -532,15 +521,6 @@ def _check_timing(frames: int, frame_rate_hz: float, exposure_s: float) -> None:
         )
 
 
-def _inside(bbox, size, margin) -> bool:
-    return (
-        bbox[0] >= margin
-        and bbox[1] >= margin
-        and bbox[2] <= size[0] - 1 - margin
-        and bbox[3] <= size[1] - 1 - margin
-    )
-
-
 def _peak_blur(rig: StereoRig, paths: list[list[ExposurePath]]) -> float:
     return max(image_extent(rig.left, p) for frame in paths for p in frame)
 
@@ -559,7 +539,7 @@ def _problem(
     for j, frame in enumerate(paths):
         for cam, name in zip(rig.cameras, ("left", "right"), strict=True):
             for m, p in enumerate(frame):
-                if not _inside(path_bbox(cam, p, radius_mm), size, border_px):
+                if not bbox_inside(path_bbox(cam, p, radius_mm), size, border_px):
                     return f"marker {m} comes within {border_px:g} px of the {name} border"
             for a in range(len(frame)):
                 for b in range(a + 1, len(frame)):
@@ -811,7 +791,7 @@ def synthesize_sequence(
                 if not cv2.imwrite(str(tmp / (pattern % k)), img):
                     raise OSError(f"{tmp / (pattern % k)}: OpenCV could not write it")
         (tmp / "capture.json").write_text(json.dumps(capture, indent=2) + "\n")
-        write_csv(tmp / "truth_trajectories.csv", TRAJECTORY_COLUMNS, _trajectory_rows(truth))
+        write_csv(tmp / "truth_trajectories.csv", TRUTH_TRAJECTORY_COLUMNS, _trajectory_rows(truth))
         write_result(tmp / "truth.json", truth)
         _place_folder(tmp, out)
     finally:
