@@ -124,6 +124,10 @@ class SearchSettings:
     loop_misfit: float = 1.3
     # How many closed-loop starts (phases round the loop) such a dot is raced from.
     loop_phases: int = 6
+    # A kept polynomial (or spline, free) path whose travel along its principal axis
+    # exceeds this multiple of its extent there (it doubles back) is fitted again from its
+    # positions in order along that axis (`unfolded_start`; the lower AIC kept).
+    fold_ratio: float = 1.5
     # Threads for a dot's starts; None: the usable CPU cores, at most 4.
     workers: int | None = None
 
@@ -455,6 +459,24 @@ def loop_starts(D: Float[np.ndarray, "N 3"], phases: int = 6) -> list[np.ndarray
     return out
 
 
+def unfolded_start(D: Float[np.ndarray, "N 3"]) -> tuple[np.ndarray, float]:
+    """A path D (N, 3) put in order along its principal axis, and how far it doubles back
+    there: its travel along the axis over its extent (1 for a path that never turns back).
+
+    Each camera's blurred image is the mean of the moments' images, whatever their order;
+    only the pairing of the views' moments and the path model's smoothness order them. A
+    fit can end in a folded path that visits the streak's places in a zigzag and explains
+    both images nearly as well; the same places in order along the streak start the fit
+    in the basin of the monotone path."""
+    D = np.asarray(D, dtype=float)
+    c = D.mean(axis=0)
+    _, _, Vt = np.linalg.svd(D - c, full_matrices=False)
+    s = (D - c) @ Vt[0]
+    extent = float(np.ptp(s))
+    ratio = float(np.sum(np.abs(np.diff(s)))) / extent if extent > 0 else 1.0
+    return D[np.argsort(s, kind="stable")], ratio
+
+
 def _pair_tilts(rig, left: FitResult, right: FitResult, min_deg: float):
     """The attitudes two monocular fits allow, paired across the views.
 
@@ -605,6 +627,30 @@ def _loops(prep, ks, run, best, degree: int, arc: bool, search, workers) -> list
     return best
 
 
+def _unfold(prep, ks, run, best, search) -> list[FitResult]:
+    """The dots whose kept path doubles back along its principal axis (`fold_ratio`)
+    fitted again, all stages, from their positions in order along it (`unfolded_start`) at
+    their mean tilt; the lower AIC kept. A path that really turns back (a vibrating dot at
+    its turning point) keeps its own fit. A kept arc is left as it is: it sweeps its
+    ellipse one way and cannot zigzag (one of more than 180° turns back along its axis)."""
+    cfg = prep.config
+    best = list(best)
+    folded = []
+    for j, b in enumerate(best):
+        if cfg.path == "arc" or (cfg.path == "poly" and int(b.degree) < 0):
+            continue
+        start, ratio = unfolded_start(np.asarray(b.D))
+        if ratio > search.fold_ratio:
+            r = np.repeat(np.asarray(b.r).mean(0, keepdims=True), len(start), 0)
+            folded.append((j, prep.problem_for(ks[j], r, start)))
+    if folded:
+        js, ps = zip(*folded, strict=True)
+        for j, alt in zip(js, run(list(ps), Plan(), None), strict=True):
+            if float(alt.aic) < float(best[j].aic):
+                best[j] = alt
+    return best
+
+
 @dataclass(frozen=True)
 class Rival:
     """The best full fit of a dot from the starts its kept fit did not come from: how much
@@ -646,7 +692,9 @@ def search_dots(
     by more than `tilt_reversal_rad` is fitted once more, all stages, from its own path
     with the tilt reversed in time (lower AIC kept); one that leaves its streak
     unexplained or keeps a polynomial over the arc is raced from closed-loop starts around
-    its path (`loop_starts`; lower AIC kept). A race winner seen obliquely (further than
+    its path (`loop_starts`; lower AIC kept). One whose path doubles back along its
+    principal axis is fitted again from its places in order along it (`unfolded_start`;
+    lower AIC kept). A race winner seen obliquely (further than
     `twofold_deg` from a camera's line of sight) races again from its tilt mirrored about
     each such line (`mirrored_tilt`). A kept fit that still leaves its streak not quite
     explained (`rival_misfit`) is fitted through all stages from every other start, the
@@ -710,6 +758,7 @@ def search_dots(
                 best[j] = alt
     if degree_race:
         best = _loops(prep, ks, run, best, max(cfg.degrees), cfg.arc, search, workers)
+    best = _unfold(prep, ks, run, best, search)
     best, rivals = _rivals(prep, ks, run, best, best_name, search, workers)
     # Report the streak-end path as the initial path (the contract's initial_moments).
     first = [prep.problems[k] for k in ks]

@@ -1,7 +1,8 @@
 """The search on oblique dots: the two attitudes a circle's image allows (`mirrored_tilt`),
 checked against OpenCV's ellipse fit of the projected rim, and a dot seen 60° from face on
-that only the pairing of the views' attitudes recovers; a pair of dots whose streaks touch is
-never returned as one dot."""
+that only the pairing of the views' attitudes recovers; a folded path that its places in
+order along the streak unfold; a pair of dots whose streaks touch is never returned as one
+dot."""
 
 from __future__ import annotations
 
@@ -17,7 +18,15 @@ from jaxblur.metrics import path_error
 from jaxblur.pipeline import Settings, fit_capture
 from jaxblur.prepare import prepare_capture
 from jaxblur.rotation import euler_to_matrix, normal_to_euler
-from jaxblur.search import SearchSettings, mirrored_tilt, one_by_one, search_dots
+from jaxblur.search import (
+    Plan,
+    SearchSettings,
+    mirrored_tilt,
+    one_by_one,
+    search_dots,
+    solve,
+    unfolded_start,
+)
 
 RADIUS_MM = 5.0
 
@@ -128,6 +137,43 @@ def test_the_paired_planes_recover_an_oblique_dot_a_single_plane_misses(tmp_path
     assert min(angles[1]) > 50.0 and max(angles[1]) > 65.0, angles
     assert errors["paired"] <= 2.0, errors
     assert errors["single"] >= 5.0, errors
+
+
+def test_unfolded_start_orders_a_zigzag_along_its_axis():
+    """A straight path never doubles back (ratio 1); visited out and back in a zigzag, the
+    same places have a travel along the axis of ≈ 2× their extent, and `unfolded_start`
+    returns them in order (either sense)."""
+    t = np.linspace(0.0, 1.0, 9)
+    line = np.stack([3.0 * t, -2.0 * t, 5.0 + 0.5 * t], axis=1)
+    start, ratio = unfolded_start(line)
+    assert ratio == pytest.approx(1.0)
+    zigzag = line[[0, 2, 4, 6, 8, 7, 5, 3, 1]]
+    start, ratio = unfolded_start(zigzag)
+    assert ratio == pytest.approx(2.0 - 1.0 / 8.0)
+    assert np.allclose(start, line) or np.allclose(start, line[::-1])
+
+
+def test_a_folded_fit_is_unfolded_by_its_places_in_order(tmp_path):
+    """The SMP image of one camera is the mean of its moments' images in any order: a fit
+    started from the true places visited out and back (a zigzag) stays in that folded basin
+    (measured, 8 moments, 10 px, seed 0: degree 6, 1.28 mm off, 22× its bound, AIC 1135
+    above the unfolded fit; 16 moments, seeds 0 and 1: 1.30 and 2.12 mm); from the same
+    fit's places in order along the streak (`unfolded_start`, what `search_dots` does for a
+    path that doubles back by more than `fold_ratio`) it ends within 2× its bound (measured
+    0.019 mm, 0.98×)."""
+    truth = synth.synthesize(tmp_path / "cap", seed=0, blur_px=10.0, moments=8, n_targets=1)
+    true_D = np.array([m["D_mm"] for m in truth["targets"][0]["moments"]])
+    prep = prepare_capture(load_capture(tmp_path / "cap"))
+    n = len(true_D)
+    zigzag = true_D[np.r_[np.arange(0, n, 2), np.arange(n - 1, 0, -2)]]
+    tilt = np.repeat(np.asarray(prep.inits[0][0]).mean(0, keepdims=True), n, 0)
+    folded = solve(prep.problem_for(0, tilt, zigzag), prep.config, Plan())
+    start, ratio = unfolded_start(np.asarray(folded.D))
+    assert ratio > SearchSettings().fold_ratio
+    assert path_error(np.asarray(folded.D), true_D) > 5.0 * float(folded.crlb_mm)
+    unfolded = solve(prep.problem_for(0, tilt, start), prep.config, Plan())
+    assert float(unfolded.aic) < float(folded.aic) - 10.0
+    assert path_error(np.asarray(unfolded.D), true_D) <= 2.0 * float(unfolded.crlb_mm)
 
 
 def test_a_touching_pair_is_never_returned_as_one_dot(tmp_path):
