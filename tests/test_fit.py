@@ -238,12 +238,18 @@ def test_psf_score_predicts_the_psf_stage(scene):
     assert int(solve(prob, search=SearchSettings(psf_gain=gains[1] - 1.0)).steps) > int(sharp.steps)
 
 
-def test_jaxopt_agrees_with_optimistix(scene, fits):
+def test_jaxopt_agrees_with_optimistix(scene):
+    """jaxopt's LevenbergMarquardt (`FitConfig(solver="jaxopt")`) and optimistix's end a
+    stage (degree 2, with its bound) at the same path and bound. One stage: the solver is
+    the only difference between the two, and each of the other stages calls it alike."""
     _, problems, _, _, _ = scene
-    res = solve(problems[0], FitConfig(solver="jaxopt"))
-    assert bool(res.converged)
-    diff = float(np.max(np.abs(np.asarray(res.D) - np.asarray(fits[0].D))))
+    one = Plan(degrees=(2,), arc=False)
+    ref = solve(problems[0], plan=one)
+    res = solve(problems[0], FitConfig(solver="jaxopt"), plan=one)
+    assert bool(res.converged) and bool(ref.converged)
+    diff = float(np.max(np.abs(np.asarray(res.D) - np.asarray(ref.D))))
     assert diff <= 1e-3, f"jaxopt and optimistix differ by {diff:.2e} mm"
+    assert float(res.crlb_mm) == pytest.approx(float(ref.crlb_mm), rel=1e-3)
 
 
 def test_relaxation_solves_lms_step_as_cholesky_does(scene):
