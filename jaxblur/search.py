@@ -73,6 +73,8 @@ __all__ = [
     "Rival",
     "loop_starts",
     "mirrored_tilt",
+    "unfolded_start",
+    "unfold_dots",
     "default_workers",
 ]
 
@@ -627,14 +629,23 @@ def _loops(prep, ks, run, best, degree: int, arc: bool, search, workers) -> list
     return best
 
 
-def _unfold(prep, ks, run, best, search) -> list[FitResult]:
-    """The dots whose kept path doubles back along its principal axis (`fold_ratio`)
-    fitted again, all stages, from their positions in order along it (`unfolded_start`) at
-    their mean tilt; the lower AIC kept. A path that really turns back (a vibrating dot at
-    its turning point) keeps its own fit. A kept arc is left as it is: it sweeps its
-    ellipse one way and cannot zigzag (one of more than 180° turns back along its axis)."""
+def unfold_dots(
+    prep: PreparedCapture,
+    ks: Sequence[int],
+    run: Runner,
+    best: Sequence[FitResult],
+    search: SearchSettings = SearchSettings(),
+) -> tuple[list[FitResult], dict[int, Rival]]:
+    """Of dots `ks` with kept fits `best`, those whose kept path doubles back along its
+    principal axis (`fold_ratio`) fitted again, all stages, from their positions in order
+    along it (`unfolded_start`) at their mean tilt; the lower AIC kept, the other its
+    `Rival`. A path that really turns back (a vibrating dot at its turning point) keeps its
+    own fit. A kept arc is left as it is: it sweeps its ellipse one way and cannot zigzag
+    (one of more than 180° turns back along its axis). Returns (the kept fits, {index
+    into `ks`: Rival} for the dots refitted)."""
     cfg = prep.config
     best = list(best)
+    rivals: dict[int, Rival] = {}
     folded = []
     for j, b in enumerate(best):
         if cfg.path == "arc" or (cfg.path == "poly" and int(b.degree) < 0):
@@ -646,20 +657,28 @@ def _unfold(prep, ks, run, best, search) -> list[FitResult]:
     if folded:
         js, ps = zip(*folded, strict=True)
         for j, alt in zip(js, run(list(ps), Plan(), None), strict=True):
-            if float(alt.aic) < float(best[j].aic):
-                best[j] = alt
-    return best
+            kept, other = (alt, best[j]) if float(alt.aic) < float(best[j].aic) else (best[j], alt)
+            best[j], rivals[j] = kept, _rival(kept, other)
+    return best, rivals
 
 
 @dataclass(frozen=True)
 class Rival:
-    """The best full fit of a dot from the starts its kept fit did not come from: how much
-    higher its AIC is (≥ 0) and how far its path lies from the kept one (mm, the mean
-    distance over the moments, either order, `metrics.path_error`). A rival within a few
+    """The best full fit of a dot from the starts its kept fit did not come from (or from
+    its places unfolded, `unfolded_start`): how much higher its AIC is (≥ 0) and how far
+    its path lies from the kept one (mm, the mean distance over the moments, either order,
+    `metrics.path_error`). A rival within a few
     AIC units but many bounds away says that the data do not decide between two paths."""
 
     aic_gap: float
     shift_mm: float
+
+
+def _rival(kept: FitResult, other: FitResult) -> Rival:
+    return Rival(
+        aic_gap=float(other.aic) - float(kept.aic),
+        shift_mm=float(path_error(np.asarray(other.D), np.asarray(kept.D))),
+    )
 
 
 @dataclass(frozen=True)
@@ -694,7 +713,7 @@ def search_dots(
     unexplained or keeps a polynomial over the arc is raced from closed-loop starts around
     its path (`loop_starts`; lower AIC kept). One whose path doubles back along its
     principal axis is fitted again from its places in order along it (`unfolded_start`;
-    lower AIC kept). A race winner seen obliquely (further than
+    lower AIC kept, the other its `Rival`). A race winner seen obliquely (further than
     `twofold_deg` from a camera's line of sight) races again from its tilt mirrored about
     each such line (`mirrored_tilt`). A kept fit that still leaves its streak not quite
     explained (`rival_misfit`) is fitted through all stages from every other start, the
@@ -758,8 +777,10 @@ def search_dots(
                 best[j] = alt
     if degree_race:
         best = _loops(prep, ks, run, best, max(cfg.degrees), cfg.arc, search, workers)
-    best = _unfold(prep, ks, run, best, search)
+    best, unfolded = unfold_dots(prep, ks, run, best, search)
     best, rivals = _rivals(prep, ks, run, best, best_name, search, workers)
+    # A dot both unfolded and raced again keeps the race's rival (the fit from every start).
+    rivals = [unfolded.get(j) if r is None else r for j, r in enumerate(rivals)]
     # Report the streak-end path as the initial path (the contract's initial_moments).
     first = [prep.problems[k] for k in ks]
     return [
@@ -795,9 +816,5 @@ def _rivals(prep, ks, run, best, names, search, workers):
         alt, _, _ = _race(prep, [ks[j] for j in js], run, Plan(), others, search, workers)
         for j, a in zip(js, alt, strict=True):
             kept, other = (a, best[j]) if float(a.aic) < float(best[j].aic) else (best[j], a)
-            best[j] = kept
-            rivals[j] = Rival(
-                aic_gap=float(other.aic) - float(kept.aic),
-                shift_mm=float(path_error(np.asarray(other.D), np.asarray(kept.D))),
-            )
+            best[j], rivals[j] = kept, _rival(kept, other)
     return best, rivals

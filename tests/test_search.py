@@ -25,6 +25,7 @@ from jaxblur.search import (
     one_by_one,
     search_dots,
     solve,
+    unfold_dots,
     unfolded_start,
 )
 
@@ -158,9 +159,9 @@ def test_a_folded_fit_is_unfolded_by_its_places_in_order(tmp_path):
     started from the true places visited out and back (a zigzag) stays in that folded basin
     (measured, 8 moments, 10 px, seed 0: degree 6, 1.28 mm off, 22× its bound, AIC 1135
     above the unfolded fit; 16 moments, seeds 0 and 1: 1.30 and 2.12 mm); from the same
-    fit's places in order along the streak (`unfolded_start`, what `search_dots` does for a
+    fit's places in order along the streak (`unfold_dots`, the stage of `search_dots` for a
     path that doubles back by more than `fold_ratio`) it ends within 2× its bound (measured
-    0.019 mm, 0.98×)."""
+    0.019 mm, 0.98×), the folded fit its rival."""
     truth = synth.synthesize(tmp_path / "cap", seed=0, blur_px=10.0, moments=8, n_targets=1)
     true_D = np.array([m["D_mm"] for m in truth["targets"][0]["moments"]])
     prep = prepare_capture(load_capture(tmp_path / "cap"))
@@ -171,9 +172,13 @@ def test_a_folded_fit_is_unfolded_by_its_places_in_order(tmp_path):
     start, ratio = unfolded_start(np.asarray(folded.D))
     assert ratio > SearchSettings().fold_ratio
     assert path_error(np.asarray(folded.D), true_D) > 5.0 * float(folded.crlb_mm)
-    unfolded = solve(prep.problem_for(0, tilt, start), prep.config, Plan())
+    search = SearchSettings()
+    (unfolded,), rivals = unfold_dots(prep, [0], one_by_one(prep.config, search), [folded], search)
     assert float(unfolded.aic) < float(folded.aic) - 10.0
     assert path_error(np.asarray(unfolded.D), true_D) <= 2.0 * float(unfolded.crlb_mm)
+    # The folded fit is the unfolded one's rival, far behind in AIC: not a doubt.
+    assert rivals[0].aic_gap == pytest.approx(float(folded.aic) - float(unfolded.aic))
+    assert rivals[0].shift_mm > 0.5
 
 
 def test_a_touching_pair_is_never_returned_as_one_dot(tmp_path):
