@@ -274,3 +274,35 @@ def test_continuity_start_follows_a_constant_acceleration_across_the_gap():
     _, D1 = continuity_start(t, period, EXPOSURE, entry(0, r0), None)
     E, vE = at(t[-1] * EXPOSURE)
     assert np.allclose(D1, E + vE * (period + t * EXPOSURE - t[-1] * EXPOSURE)[:, None])
+
+
+def test_a_dot_whose_bound_is_far_above_its_tracks_is_a_refit_candidate(tmp_path):
+    """One frame's sd 8× the others' (what a fit in another basin gives) puts that dot, and
+    no other, among the `sd_outliers` that `repair_sequence` fits again; its joins, within
+    that inflated sd, do not call it discontinuous."""
+    t = moment_times(N)
+    for k in range(FIRST, FIRST + 5):
+        D, V = _disc(0, (k - FIRST) / RATE + t * EXPOSURE)
+        sd = 8 * SD if k == FIRST + 2 else SD
+        moments = [
+            {
+                "t": float(t[i]),
+                "D_mm": D[i].tolist(),
+                "r_rad": [0.0, 0.0, 0.0],
+                "D_sd_mm": [sd] * 3,
+                "dD_dt_mm": (V[i] * EXPOSURE).tolist(),
+                "dD_dt_sd_mm": [5 * sd] * 3,
+            }
+            for i in range(N)
+        ]
+        dot = {"id": 0, "quality": "good", "warnings": [], "moments": moments,
+               "initial_moments": moments}  # fmt: skip
+        write_result(frame_path(tmp_path, k), _frame_result(k, [dot]))
+    seq = SimpleNamespace(
+        frames=tuple(range(FIRST, FIRST + 5)),
+        spec=SimpleNamespace(frame_rate_hz=RATE, exposure_s=EXPOSURE),
+    )
+    summary = link_sequence(seq, tmp_path)
+    assert [d["frame"] for d in summary["sd_outliers"]] == [FIRST + 2], summary["sd_outliers"]
+    assert summary["sd_outliers"][0]["sd_ratio"] == pytest.approx(8.0)
+    assert summary["discontinuous"] == []
