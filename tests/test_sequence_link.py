@@ -200,33 +200,40 @@ def test_a_still_dot_is_ambiguous(tmp_path):
     assert res["targets"][0]["direction"] == "ambiguous"
 
 
-def test_a_path_that_does_not_join_its_neighbours_is_suspect(tmp_path):
-    """One frame's path moved 1 mm off the marker's motion (what a fit in another basin
-    gives): that dot, and neither its neighbours nor the track's ends, is flagged
-    "discontinuous" and suspect; linking again gives the same files."""
+def _one_marker(folder, odd_shift_mm=(0.0, 0.0, 0.0), odd_sd=SD):
+    """Five frames of marker 0, frame FIRST + 2 moved by `odd_shift_mm` and given the
+    position sd `odd_sd` (the others: the truth, sd `SD`); the sequence to link them."""
     t = moment_times(N)
     for k in range(FIRST, FIRST + 5):
         D, V = _disc(0, (k - FIRST) / RATE + t * EXPOSURE)
-        if k == FIRST + 2:
-            D = D + np.array([1.0, 0.0, 0.0])
+        odd = k == FIRST + 2
+        D = D + np.asarray(odd_shift_mm) if odd else D
+        sd = odd_sd if odd else SD
         moments = [
             {
                 "t": float(t[i]),
                 "D_mm": D[i].tolist(),
                 "r_rad": [0.0, 0.0, 0.0],
-                "D_sd_mm": [SD] * 3,
+                "D_sd_mm": [sd] * 3,
                 "dD_dt_mm": (V[i] * EXPOSURE).tolist(),
-                "dD_dt_sd_mm": [5 * SD] * 3,
+                "dD_dt_sd_mm": [5 * sd] * 3,
             }
             for i in range(N)
         ]
         dot = {"id": 0, "quality": "good", "warnings": [], "moments": moments,
                "initial_moments": moments}  # fmt: skip
-        write_result(frame_path(tmp_path, k), _frame_result(k, [dot]))
-    seq = SimpleNamespace(
+        write_result(frame_path(folder, k), _frame_result(k, [dot]))
+    return SimpleNamespace(
         frames=tuple(range(FIRST, FIRST + 5)),
         spec=SimpleNamespace(frame_rate_hz=RATE, exposure_s=EXPOSURE),
     )
+
+
+def test_a_path_that_does_not_join_its_neighbours_is_suspect(tmp_path):
+    """One frame's path moved 1 mm off the marker's motion (what a fit in another basin
+    gives): that dot, and neither its neighbours nor the track's ends, is flagged
+    "discontinuous" and suspect; linking again gives the same files."""
+    seq = _one_marker(tmp_path, odd_shift_mm=(1.0, 0.0, 0.0))
     summary = link_sequence(seq, tmp_path)
     assert [d["frame"] for d in summary["discontinuous"]] == [FIRST + 2]
     files = {k: json.loads(frame_path(tmp_path, k).read_text()) for k in seq.frames}
@@ -280,28 +287,7 @@ def test_a_dot_whose_bound_is_far_above_its_tracks_is_a_refit_candidate(tmp_path
     """One frame's sd 8× the others' (what a fit in another basin gives) puts that dot, and
     no other, among the `sd_outliers` that `repair_sequence` fits again; its joins, within
     that inflated sd, do not call it discontinuous."""
-    t = moment_times(N)
-    for k in range(FIRST, FIRST + 5):
-        D, V = _disc(0, (k - FIRST) / RATE + t * EXPOSURE)
-        sd = 8 * SD if k == FIRST + 2 else SD
-        moments = [
-            {
-                "t": float(t[i]),
-                "D_mm": D[i].tolist(),
-                "r_rad": [0.0, 0.0, 0.0],
-                "D_sd_mm": [sd] * 3,
-                "dD_dt_mm": (V[i] * EXPOSURE).tolist(),
-                "dD_dt_sd_mm": [5 * sd] * 3,
-            }
-            for i in range(N)
-        ]
-        dot = {"id": 0, "quality": "good", "warnings": [], "moments": moments,
-               "initial_moments": moments}  # fmt: skip
-        write_result(frame_path(tmp_path, k), _frame_result(k, [dot]))
-    seq = SimpleNamespace(
-        frames=tuple(range(FIRST, FIRST + 5)),
-        spec=SimpleNamespace(frame_rate_hz=RATE, exposure_s=EXPOSURE),
-    )
+    seq = _one_marker(tmp_path, odd_sd=8 * SD)
     summary = link_sequence(seq, tmp_path)
     assert [d["frame"] for d in summary["sd_outliers"]] == [FIRST + 2], summary["sd_outliers"]
     assert summary["sd_outliers"][0]["sd_ratio"] == pytest.approx(8.0)
