@@ -10,7 +10,9 @@ A dot's fit is a sequence of LM stages (`jaxblur.fit.fit_stage`) chosen here:
   the streak-end start and its constant-depth variant (`SearchSettings.starts`), raced at
   the lowest degree; the winner goes on through the higher degrees and the arc; a fit
   whose tilt turns is fitted again with the tilt reversed; one that leaves its streak
-  unexplained is raced again from closed-loop starts.
+  unexplained is raced again from closed-loop starts; one whose path doubles back along
+  its streak is fitted again from its places in order; one still not quite explained is
+  fitted from every other start, and the fit it does not keep is its `Rival`.
 
 Every threshold is a field of `SearchSettings`; what one call of the staged fit does is a
 `Plan`. docs/design/search.md gives the reasons and the measurements behind the defaults.
@@ -128,7 +130,8 @@ class SearchSettings:
     loop_phases: int = 6
     # A kept polynomial (or spline, free) path whose travel along its principal axis
     # exceeds this multiple of its extent there (it doubles back) is fitted again from its
-    # positions in order along that axis (`unfolded_start`; the lower AIC kept).
+    # positions in order along that axis (`unfolded_start`; the lower AIC kept, the other
+    # the dot's `Rival`).
     fold_ratio: float = 1.5
     # Threads for a dot's starts; None: the usable CPU cores, at most 4.
     workers: int | None = None
@@ -681,6 +684,18 @@ def _rival(kept: FitResult, other: FitResult) -> Rival:
     )
 
 
+def _closer(raced: Rival | None, unfolded: Rival | None, same_kept: bool) -> Rival | None:
+    """A dot's rival when both the race from the other starts and the unfolding fitted
+    one: the one nearer in AIC while both are measured against the same kept fit; the
+    race's where the race replaced the kept fit (its rival is then the fit it replaced,
+    which is no worse than the unfolding's)."""
+    if raced is None or unfolded is None:
+        return unfolded if raced is None else raced
+    if same_kept and unfolded.aic_gap < raced.aic_gap:
+        return unfolded
+    return raced
+
+
 @dataclass(frozen=True)
 class Searched:
     """A dot's kept fit and, where the search fitted one, its `Rival`."""
@@ -706,18 +721,19 @@ def search_dots(
     depth to find. `search.starts` picks them (`SearchSettings`); with "views" the stereo
     starts join only for a dot whose best view start fits badly.
 
-    With the default degree="auto", the starts race at the lowest candidate degree and
-    only the winner goes on to the higher ones and the arc. A kept fit whose normal turns
-    by more than `tilt_reversal_rad` is fitted once more, all stages, from its own path
-    with the tilt reversed in time (lower AIC kept); one that leaves its streak
-    unexplained or keeps a polynomial over the arc is raced from closed-loop starts around
-    its path (`loop_starts`; lower AIC kept). One whose path doubles back along its
+    With the default degree="auto", the starts race at the lowest candidate degree; a
+    race winner seen obliquely (further than `twofold_deg` from a camera's line of sight)
+    races again from its tilt mirrored about each such line (`mirrored_tilt`); only the
+    winner goes on to the higher degrees and the arc. Then, in this order: a kept fit
+    whose normal turns by more than `tilt_reversal_rad` is fitted once more, all stages,
+    from its own path with the tilt reversed in time (lower AIC kept); one that leaves its
+    streak unexplained or keeps a polynomial over the arc is raced from closed-loop starts
+    around its path (`loop_starts`; lower AIC kept); one whose path doubles back along its
     principal axis is fitted again from its places in order along it (`unfolded_start`;
-    lower AIC kept, the other its `Rival`). A race winner seen obliquely (further than
-    `twofold_deg` from a camera's line of sight) races again from its tilt mirrored about
-    each such line (`mirrored_tilt`). A kept fit that still leaves its streak not quite
-    explained (`rival_misfit`) is fitted through all stages from every other start, the
-    lower AIC kept and the other returned as its `Rival`. `run` fits a list of problems
+    lower AIC kept, the other its `Rival`); one that still leaves its streak not quite
+    explained (`rival_misfit`) is fitted through all stages from every other start of the
+    race, the lower AIC kept and the other its `Rival` (of two rivals, the nearer in
+    AIC). `run` fits a list of problems
     under a `Plan` (`one_by_one`, `as_batch`); the starts of a race run in
     `search.workers` threads, so `run` must be safe to call from several threads at once.
     """
@@ -778,9 +794,9 @@ def search_dots(
     if degree_race:
         best = _loops(prep, ks, run, best, max(cfg.degrees), cfg.arc, search, workers)
     best, unfolded = unfold_dots(prep, ks, run, best, search)
+    before = list(best)
     best, rivals = _rivals(prep, ks, run, best, best_name, search, workers)
-    # A dot both unfolded and raced again keeps the race's rival (the fit from every start).
-    rivals = [unfolded.get(j) if r is None else r for j, r in enumerate(rivals)]
+    rivals = [_closer(r, unfolded.get(j), best[j] is before[j]) for j, r in enumerate(rivals)]
     # Report the streak-end path as the initial path (the contract's initial_moments).
     first = [prep.problems[k] for k in ks]
     return [

@@ -20,7 +20,9 @@ from jaxblur.prepare import prepare_capture
 from jaxblur.rotation import euler_to_matrix, normal_to_euler
 from jaxblur.search import (
     Plan,
+    Rival,
     SearchSettings,
+    _closer,
     mirrored_tilt,
     one_by_one,
     search_dots,
@@ -179,6 +181,20 @@ def test_a_folded_fit_is_unfolded_by_its_places_in_order(tmp_path):
     # The folded fit is the unfolded one's rival, far behind in AIC: not a doubt.
     assert rivals[0].aic_gap == pytest.approx(float(folded.aic) - float(unfolded.aic))
     assert rivals[0].shift_mm > 0.5
+
+
+def test_of_two_rivals_the_nearer_in_aic_to_the_same_kept_fit_is_reported():
+    """A dot both unfolded and raced from the other starts has two fits it did not keep;
+    its rival is the nearer in AIC while both are measured from the same kept fit (a close
+    fold far away must still make the dot suspect), and the race's where the race replaced
+    the kept fit (the replaced fit is then its rival)."""
+    near, far = Rival(aic_gap=4.0, shift_mm=1.0), Rival(aic_gap=40.0, shift_mm=0.01)
+    assert _closer(far, near, same_kept=True) is near
+    assert _closer(near, far, same_kept=True) is near
+    assert _closer(far, near, same_kept=False) is far
+    assert _closer(None, near, same_kept=True) is near
+    assert _closer(far, None, same_kept=True) is far
+    assert _closer(None, None, same_kept=True) is None
 
 
 def test_a_touching_pair_is_never_returned_as_one_dot(tmp_path):
