@@ -326,3 +326,25 @@ def test_docs_name_the_skipped_entries_keys():
     known = set(formats.schema("result")["$defs"]["skipped"]["properties"])
     text = DOCS.read_text().split("### skipped[i]")[1].split("\n## ")[0]
     assert set(re.findall(r"`([a-z_]+)`", text)) & known == known
+
+
+@pytest.mark.parametrize(
+    "columns, after",
+    [
+        (formats.CSV_COLUMNS, "one row per dot and moment, with a header: `"),
+        (
+            formats.TRAJECTORY_COLUMNS,
+            "`trajectories.csv` | one row per marker, frame and moment: `",
+        ),
+        (
+            formats.TRUTH_TRAJECTORY_COLUMNS,
+            "has a header and one row per marker, frame and moment: `",
+        ),
+    ],
+)
+def test_docs_list_each_csvs_columns_in_order(columns, after):
+    """The columns each CSV writer uses are those docs/formats.md lists, in its order."""
+    text = " ".join(DOCS.read_text().split())
+    assert after in text, after
+    listed = text.split(after, 1)[1].split("`", 1)[0]
+    assert tuple(c.strip() for c in listed.split(",")) == columns

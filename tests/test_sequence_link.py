@@ -285,8 +285,8 @@ def test_continuity_start_follows_a_constant_acceleration_across_the_gap():
 
 def test_a_dot_whose_bound_is_far_above_its_tracks_is_a_refit_candidate(tmp_path):
     """One frame's sd 8× the others' (what a fit in another basin gives) puts that dot, and
-    no other, among the `sd_outliers` that `repair_sequence` fits again; its joins, within
-    that inflated sd, do not call it discontinuous."""
+    no other, among the `sd_outliers` that `repair_sequence` fits again, though its path
+    lies on the track and its joins do not call it discontinuous: the sd alone flags it."""
     seq = _one_marker(tmp_path, odd_sd=8 * SD)
     summary = link_sequence(seq, tmp_path)
     assert [d["frame"] for d in summary["sd_outliers"]] == [FIRST + 2], summary["sd_outliers"]

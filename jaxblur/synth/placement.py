@@ -31,6 +31,7 @@ from .scene import (
 )
 
 __all__ = [
+    "bbox_inside",
     "place_canonical",
     "place_off_centre",
     "random_path",
