@@ -8,6 +8,7 @@ The capture is the scene of test_fit.py (two dots, 6 px, 8 moments), written by
 from __future__ import annotations
 
 import argparse
+import functools
 import io
 import json
 import os
@@ -555,10 +556,16 @@ def test_a_12_bit_camera_in_16_bit_files_is_masked_at_its_saturation(folder, tmp
         load_capture(rig)
 
 
-def test_a_wrong_radius_is_suspect_and_exits_1(folder, tmp_path, capsys):
+def test_a_wrong_radius_is_suspect_and_exits_1(folder, tmp_path, capsys, monkeypatch):
     """capture.json says 6 mm for the 5 mm dots: the model cannot explain the crops, each
     dot is "suspect" with a misfit warning, results are still written, and the exit status
-    is 1 with a line naming the dots."""
+    is 1 with a line naming the dots. The verdict reads the crops and the kept fit, however
+    the search found it: the streak-end start alone, without the rival and loop races that
+    a misfit sets off (more programs to compile at the crops' new size, 103 s against 77 s)."""
+    from jaxblur import search
+
+    fast = functools.partial(search.SearchSettings, rival_misfit=np.inf, loop_misfit=np.inf)
+    monkeypatch.setattr(search, "SearchSettings", fast)
     wrong = tmp_path / "wrong"
     shutil.copytree(folder, wrong)
     cj = json.loads((wrong / "capture.json").read_text())
