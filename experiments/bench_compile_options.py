@@ -56,7 +56,7 @@ def child(folder: Path) -> dict:
     capture = load_capture(folder)
     compile_count()  # counting from here
     t0 = time.perf_counter()
-    fitted, _ = fit_capture(capture)
+    fit_capture(capture)
     t1 = time.perf_counter()
     again, _ = fit_capture(capture)
     t2 = time.perf_counter()

@@ -733,9 +733,9 @@ def search_dots(
     lower AIC kept, the other its `Rival`); one that still leaves its streak not quite
     explained (`rival_misfit`) is fitted through all stages from every other start of the
     race, the lower AIC kept and the other its `Rival` (of two rivals, the nearer in
-    AIC). `run` fits a list of problems
-    under a `Plan` (`one_by_one`, `as_batch`); the starts of a race run in
-    `search.workers` threads, so `run` must be safe to call from several threads at once.
+    AIC). `run` fits a list of problems under a `Plan` (`one_by_one`, `as_batch`); the
+    starts of a race run in `search.workers` threads, so `run` must be safe to call from
+    several threads at once.
     """
     ks = list(ks)
     cfg = prep.config
