@@ -128,9 +128,9 @@ class SearchSettings:
     loop_misfit: float = 1.3
     # How many closed-loop starts (phases round the loop) such a dot is raced from.
     loop_phases: int = 6
-    # A kept polynomial (or spline, free) path whose travel along its principal axis
-    # exceeds this multiple of its extent there (it doubles back) is fitted again from its
-    # positions in order along that axis (`unfolded_start`; the lower AIC kept, the other
+    # A kept polynomial (or spline, free) path whose travel exceeds this multiple of its
+    # places' travel in order along its principal axis (it doubles back on itself) is
+    # fitted again from them in that order (`unfolded_start`; the lower AIC kept, the other
     # the dot's `Rival`).
     fold_ratio: float = 1.5
     # Threads for a dot's starts; None: the usable CPU cores, at most 4.
@@ -465,21 +465,26 @@ def loop_starts(D: Float[np.ndarray, "N 3"], phases: int = 6) -> list[np.ndarray
 
 
 def unfolded_start(D: Float[np.ndarray, "N 3"]) -> tuple[np.ndarray, float]:
-    """A path D (N, 3) put in order along its principal axis, and how far it doubles back
-    there: its travel along the axis over its extent (1 for a path that never turns back).
+    """A path D (N, 3) put in order along its principal axis, and how much shorter that
+    makes it: its travel over the travel of its places in that order (1 for a path that
+    never turns back along the axis, ≈ 2 for one visited out and back, < 1 for an arc of
+    more than 180°, whose places in order along the axis jump between its two sides).
 
     Each camera's blurred image is the mean of the moments' images, whatever their order;
     only the pairing of the views' moments and the path model's smoothness order them. A
     fit can end in a folded path that visits the streak's places in a zigzag and explains
     both images nearly as well; the same places in order along the streak start the fit
-    in the basin of the monotone path."""
+    in the basin of the monotone path. A path that turns round a curve is not folded: its
+    places in order along the axis make a longer path, not a shorter one."""
     D = np.asarray(D, dtype=float)
     c = D.mean(axis=0)
     _, _, Vt = np.linalg.svd(D - c, full_matrices=False)
-    s = (D - c) @ Vt[0]
-    extent = float(np.ptp(s))
-    ratio = float(np.sum(np.abs(np.diff(s)))) / extent if extent > 0 else 1.0
-    return D[np.argsort(s, kind="stable")], ratio
+    ordered = D[np.argsort((D - c) @ Vt[0], kind="stable")]
+    travel = float(np.sum(np.linalg.norm(np.diff(ordered, axis=0), axis=-1)))
+    ratio = (
+        float(np.sum(np.linalg.norm(np.diff(D, axis=0), axis=-1))) / travel if travel > 0 else 1.0
+    )
+    return ordered, ratio
 
 
 def _pair_tilts(rig, left: FitResult, right: FitResult, min_deg: float):
@@ -639,13 +644,13 @@ def unfold_dots(
     best: Sequence[FitResult],
     search: SearchSettings = SearchSettings(),
 ) -> tuple[list[FitResult], dict[int, Rival]]:
-    """Of dots `ks` with kept fits `best`, those whose kept path doubles back along its
-    principal axis (`fold_ratio`) fitted again, all stages, from their positions in order
-    along it (`unfolded_start`) at their mean tilt; the lower AIC kept, the other its
-    `Rival`. A path that really turns back (a vibrating dot at its turning point) keeps its
-    own fit. A kept arc is left as it is: it sweeps its ellipse one way and cannot zigzag
-    (one of more than 180° turns back along its axis). Returns (the kept fits, {index
-    into `ks`: Rival} for the dots refitted)."""
+    """Of dots `ks` with kept fits `best`, those whose kept path doubles back on itself
+    (`unfolded_start`'s ratio above `fold_ratio`) fitted again, all stages, from their
+    positions in order along their principal axis at their mean tilt; the lower AIC kept,
+    the other its `Rival`. A path that really turns back (a vibrating dot at its turning
+    point) keeps its own fit. A kept arc is left as it is: it sweeps its ellipse one way
+    and cannot zigzag. Returns (the kept fits, {index into `ks`: Rival} for the dots
+    refitted)."""
     cfg = prep.config
     best = list(best)
     rivals: dict[int, Rival] = {}

@@ -144,16 +144,32 @@ def test_the_paired_planes_recover_an_oblique_dot_a_single_plane_misses(tmp_path
 
 def test_unfolded_start_orders_a_zigzag_along_its_axis():
     """A straight path never doubles back (ratio 1); visited out and back in a zigzag, the
-    same places have a travel along the axis of ≈ 2× their extent, and `unfolded_start`
-    returns them in order (either sense)."""
+    same places travel 15 steps where in order along the axis they travel 8, and
+    `unfolded_start` returns them in that order (either sense)."""
     t = np.linspace(0.0, 1.0, 9)
     line = np.stack([3.0 * t, -2.0 * t, 5.0 + 0.5 * t], axis=1)
     start, ratio = unfolded_start(line)
     assert ratio == pytest.approx(1.0)
     zigzag = line[[0, 2, 4, 6, 8, 7, 5, 3, 1]]
     start, ratio = unfolded_start(zigzag)
-    assert ratio == pytest.approx(2.0 - 1.0 / 8.0)
+    assert ratio == pytest.approx(15.0 / 8.0)
     assert np.allclose(start, line) or np.allclose(start, line[::-1])
+
+
+@pytest.mark.parametrize("n", [8, 16])
+@pytest.mark.parametrize("span_deg", [90.0, 180.0, 270.0, 330.0])
+def test_an_arc_is_not_folded_however_far_it_turns(n, span_deg):
+    """An arc of more than 180° turns back along its principal axis (a marker on a disc
+    spinning fast), but it is no fold: its places in order along the axis jump between
+    its two sides, a longer path (ratio ≤ 1, below `fold_ratio`: no refit). The same arc's
+    places visited out and back are a fold (ratio ≈ 2)."""
+    phi = np.radians(np.linspace(0.0, span_deg, n))
+    arc = np.stack([20.0 * np.cos(phi), 20.0 * np.sin(phi), 1000.0 + 0.0 * phi], axis=1)
+    _, ratio = unfolded_start(arc)
+    assert ratio <= 1.0 + 1e-12
+    if span_deg <= 180.0:
+        zigzag = arc[np.r_[np.arange(0, n, 2), np.arange(n - 1, 0, -2)]]
+        assert unfolded_start(zigzag)[1] > 1.8 > SearchSettings().fold_ratio
 
 
 def test_a_folded_fit_is_unfolded_by_its_places_in_order(tmp_path):
