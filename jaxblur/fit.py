@@ -587,7 +587,7 @@ def _fit_one(problem: FitProblem, config: FitConfig, stop: Stopping) -> FitResul
     r_sub, D_sub = problem.path.sub_poses(cD, cr)
     K = problem.cD0.shape[0]
     free_orders = jnp.sum(problem.pin[: 3 * K : 3] == 0)
-    degree = -1 if problem.path.kind == "arc" else free_orders - 1
+    degree = jnp.where(problem.path.arc, -1, free_orders - 1)
     chi2, rms = _image_fit(res, problem)
     n = problem.path.moments
     nan = jnp.full((), jnp.nan, z.dtype)
@@ -679,7 +679,7 @@ def layout_pins(path: PathModel, K: int, Kr: int) -> Array:
     entries it does not use (`path.PathModel`); none for the other models; and the PSF
     variances, held at 0 until the search frees them (`psf_pins`)."""
     pin = np.zeros((K, 3))
-    if path.kind == "arc":
+    if path.is_arc():
         pin[ARC_ROWS - 1, 1:] = PIN
         pin[ARC_ROWS:] = PIN
     phot = np.zeros((2, _N_PHOT))

@@ -27,7 +27,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, Bool, Float
 
 from .render import moment_times, sample_matrix
 
@@ -88,12 +88,16 @@ def arc_shapes(x: Float[Array, "N"], s, at: Float[Array, "M"] | None = None):
         half = 0.25 * s * u
         return -2.0 * jnp.sin(half) ** 2, jnp.sin(2.0 * half)
 
-    A = jnp.stack([jnp.ones_like(x), x], axis=-1)
+    # The least-squares line a + b·x through g over the moments, from the 2 × 2 normal
+    # equations written out (a general solve's LU is most of the arc's compiled code).
+    n, sx, sxx = x.shape[-1], jnp.sum(x), jnp.sum(x * x)
+    det = n * sxx - sx * sx
     out = []
     for g, h in zip(raw(x), raw(at), strict=True):
-        ab = jnp.linalg.solve(A.T @ A, A.T @ g)
-        rms = jnp.sqrt(jnp.mean((g - A @ ab) ** 2))
-        out.append((h - ab[0] - ab[1] * at) / rms)
+        sg, sxg = jnp.sum(g), jnp.sum(x * g)
+        a, b = (sxx * sg - sx * sxg) / det, (n * sxg - sx * sg) / det
+        rms = jnp.sqrt(jnp.mean((g - a - b * x) ** 2))
+        out.append((h - a - b * at) / rms)
     return out[0], out[1]
 
 
@@ -103,11 +107,12 @@ class PathModel(eqx.Module):
     basis_D (N, K) maps the position coefficients (K, 3) to D (N, 3) in mm; basis_r
     (N, Kr) maps the tilt coefficients (Kr, 2) to (rx, ry) (N, 2) in radians; rz (N,) is
     fixed. The sub_ fields are the same at the M = N·S sub-sample times of the exposure
-    integration (`sub_poses`). For kind "arc", the first rows of the position
-    coefficients are the arc's (c, v, a, b, (s, 0, 0)) and the rest unused, so that an arc
-    and a polynomial over the same K share one parameter layout (`fit` compares and
-    stacks their results); basis_D is the Legendre basis, whose first two columns are the
-    arc's 1 and x.
+    integration (`sub_poses`). The arc (`make_path_model("arc")`) is kind "poly" with
+    `arc` true: the first rows of its position coefficients are the arc's (c, v, a, b,
+    (s, 0, 0)) and the rest unused, so that an arc and a polynomial over the same K share
+    one parameter layout (`fit` compares and stacks their results); basis_D is the
+    Legendre basis, whose first two columns are the arc's 1 and x. `arc` is an array, not
+    a static field: the search's polynomial and arc stages run one compiled fit.
     """
 
     basis_D: Float[Array, "N K"]
@@ -118,6 +123,9 @@ class PathModel(eqx.Module):
     sub_rz: Float[Array, "M"]
     # d(basis_D)/dt at the moments: the velocity of the linear models (`velocities`).
     dbasis_D: Float[Array, "N K"]
+    # True: the elliptic arc on the Legendre layout (kind "poly"); batched or not.
+    arc: Bool[Array, ""]
+    # The basis: "poly" (Legendre, the arc's too), "spline" or "free".
     kind: str = eqx.field(static=True)
 
     @property
@@ -130,14 +138,27 @@ class PathModel(eqx.Module):
 
     def _evaluate(self, cD, cr, BD, Br, rz):
         """(r, D) on the bases BD, Br (the moments' or the sub-samples'), spin rz."""
-        if self.kind == "arc":
-            # The shapes are normalised over the moments (basis_D), evaluated at BD's times.
-            xs = BD[:, 1]
-            f1, f2 = arc_shapes(self.basis_D[:, 1], cD[4, 0], xs)
-            D = BD[:, :1] * cD[0] + xs[:, None] * cD[1] + f1[:, None] * cD[2] + f2[:, None] * cD[3]
+        arc = self.is_arc()
+        if arc is None:
+            # Traced (the fit's program): both evaluated and one kept, a few operations
+            # against a render.
+            D = jnp.where(self.arc, self._arc_at(cD, BD[:, 1]), BD @ cD)
         else:
-            D = BD @ cD
+            D = self._arc_at(cD, BD[:, 1]) if arc else BD @ cD
         return jnp.concatenate([Br @ cr, rz[:, None]], axis=-1), D
+
+    def is_arc(self) -> bool | None:
+        """Whether this is the arc; None where that is only known at run time (traced)."""
+        if self.kind != "poly" or self.basis_D.shape[-1] < ARC_ROWS:
+            return False  # no room for the arc's rows
+        if isinstance(self.arc, jax.core.Tracer):
+            return None
+        return bool(np.all(np.asarray(self.arc)))
+
+    def _arc_at(self, cD, xs):
+        # The shapes are normalised over the moments (basis_D), evaluated at times xs.
+        f1, f2 = arc_shapes(self.basis_D[:, 1], cD[4, 0], xs)
+        return cD[0] + xs[:, None] * cD[1] + f1[:, None] * cD[2] + f2[:, None] * cD[3]
 
     def poses(self, cD: Float[Array, "K 3"], cr: Float[Array, "Kr 2"]):
         """(r (N, 3), D (N, 3)) from the coefficients."""
@@ -158,21 +179,13 @@ class PathModel(eqx.Module):
         """dD/dt (mm per unit of t, the exposure) at the moments: the path model's own
         derivative ("free": the slope of the piecewise-linear path the renderer draws
         between moments, central where a moment has both neighbours)."""
-        if self.kind != "arc":
+        arc = self.is_arc()
+        if arc is False:
             return self.dbasis_D @ cD
         x = self.basis_D[:, 1]
-
-        def at(xs):
-            f1, f2 = arc_shapes(x, cD[4, 0], xs)
-            return (
-                self.basis_D[:, :1] * cD[0]
-                + xs[:, None] * cD[1]
-                + f1[:, None] * cD[2]
-                + (f2[:, None] * cD[3])
-            )
-
         # x = 2t − 1: dD/dt = 2 dD/dx.
-        return 2.0 * jax.jvp(at, (x,), (jnp.ones_like(x),))[1]
+        V_arc = 2.0 * jax.jvp(lambda xs: self._arc_at(cD, xs), (x,), (jnp.ones_like(x),))[1]
+        return V_arc if arc else jnp.where(self.arc, V_arc, self.dbasis_D @ cD)
 
     def fit_coefficients(self, r: Float[Array, "N 3"], D: Float[Array, "N 3"]):
         """Least-squares coefficients that best reproduce a given per-moment path.
@@ -183,9 +196,11 @@ class PathModel(eqx.Module):
         """
         D = jnp.asarray(D)
         cr = jnp.linalg.lstsq(self.basis_r, jnp.asarray(r)[:, :2])[0]
-        if self.kind != "arc":
-            return jnp.linalg.lstsq(self.basis_D, D)[0], cr
-        return _fit_arc(self.basis_D, D), cr
+        arc = self.is_arc()
+        if arc is None:
+            cD = jnp.linalg.lstsq(self.basis_D, D)[0]
+            return jnp.where(self.arc, _fit_arc(self.basis_D, D), cD), cr
+        return (_fit_arc(self.basis_D, D) if arc else jnp.linalg.lstsq(self.basis_D, D)[0]), cr
 
 
 @jax.jit
@@ -256,6 +271,8 @@ def make_path_model(
             raise ValueError(f"`path='arc'` needs ≥ {ARC_ROWS} moments, got {moments}")
         # K = the polynomial's rows at `degree`, at least the arc's: one layout for both.
         basis_D = lambda u: _legendre(u, max(ARC_ROWS - 1, min(degree, n - 1)))  # noqa: E731
+        if degree < 0 or tilt_degree < 0:
+            raise ValueError(f"`degree={degree}`, `tilt_degree={tilt_degree}` must be ≥ 0")
     else:
         raise ValueError(f"`path={kind!r}` must be 'poly', 'spline', 'free' or 'arc'")
     if basis_D is None:
@@ -270,5 +287,7 @@ def make_path_model(
     rz_arr = np.broadcast_to(np.asarray(rz, dtype=float), (n,)).copy()
     f = jnp.result_type(float)
     return PathModel(
-        *(jnp.asarray(x, f) for x in (BD, Br, rz_arr, BDs, Brs, W @ rz_arr, dBD)), kind=kind
+        *(jnp.asarray(x, f) for x in (BD, Br, rz_arr, BDs, Brs, W @ rz_arr, dBD)),
+        arc=jnp.asarray(kind == "arc"),
+        kind="poly" if kind == "arc" else kind,
     )

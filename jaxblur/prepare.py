@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Float
@@ -286,10 +287,11 @@ def monocular(
 
 
 @eqx.filter_jit
-def _view_points(rig, camera: int, left_px, right_px, D):
+def _view_points(rig, camera, left_px, right_px, D):
     # Jitted: run eagerly, the triangulation and the iterative undistortion compiled their
-    # loops anew on every call.
-    cam = rig.cameras[camera]
+    # loops anew on every call. `camera` (0 or 1) is an array, so that one compilation
+    # serves both views (the cameras' fields are all arrays of the same shapes).
+    cam = jax.tree.map(lambda a, b: jnp.where(camera == 0, a, b), *rig.cameras)
     z = cam.depth(rig.triangulate(left_px, right_px))
     _, dirs, _ = cam.pixel_rays(cam.project(D))
     # Rays from the camera centre, scaled to camera-frame depth z (their z component is 1).
@@ -309,7 +311,7 @@ def view_start(rig: StereoRig, target: Target, D: np.ndarray, camera: int) -> np
     return np.asarray(
         _view_points(
             rig,
-            camera,
+            jnp.asarray(camera),
             jnp.asarray(target.left.centroid),
             jnp.asarray(target.right.centroid),
             jnp.asarray(D),

@@ -150,8 +150,8 @@ class SearchSettings:
 
 @dataclass(frozen=True)
 class Plan:
-    """What one call of the staged fit (`solve`, `fit_batch`) does; no field but `arc`
-    (the arc is its own path model) changes what is compiled.
+    """What one call of the staged fit (`solve`, `fit_batch`) does; no field compiles the
+    stage's fit again (the degrees are pins, the arc a flag of the path model, `PathModel`).
 
     degrees: the candidate degrees (None: `FitConfig.degrees`). arc: fit the arc after
     them (None: `FitConfig.arc`). uncertainty: the kept fit's bound and PSF stage (False:
@@ -208,7 +208,7 @@ def _finish(stage, bounds, stop, problem, result, config, search, psf: bool, alw
 
 def _as_arc(problem: FitProblem, result: FitResult) -> FitProblem:
     """The problem with the arc path model, started from `result`'s path (batched or not)."""
-    arc = dataclasses.replace(problem.path, kind="arc")
+    arc = dataclasses.replace(problem.path, arc=jnp.ones_like(problem.path.arc))
 
     def one(problem, arc, params):
         cD, cr, ph = unpack(params, problem)

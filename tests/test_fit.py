@@ -169,6 +169,24 @@ def test_the_arc_is_kept_on_helical_truth(scene, fits):
     assert np.mean(err) <= np.mean(err_poly), (err, err_poly)
 
 
+def test_the_arc_stage_runs_the_polynomial_stages_compiled_fit(scene, fits):
+    """The arc is a flag of the path model, not a static field (`path.PathModel.arc`): an
+    arc stage and a polynomial stage on the same crops are one program (one lowering, so
+    one compilation per crop size), and the arc reports itself as such (degree −1)."""
+    from jaxblur.search import _as_arc
+
+    _, problems, _, _, _ = scene
+    p = fit.without_offsets(problems[0])
+    stop = fit.Stopping.of(0.01)
+    poly = fit.fit_stage(p, FitConfig(), stop)
+    arc = _as_arc(p, poly)
+    assert not bool(p.path.arc) and bool(arc.path.arc)
+    lowered = [fit._stage_jit.lower(q, FitConfig(), stop).as_text() for q in (p, arc)]
+    assert lowered[0] == lowered[1]
+    out = fit.fit_stage(arc, FitConfig(), stop)
+    assert int(out.degree) == -1 and int(poly.degree) >= 0
+
+
 def test_uncertainty_is_consistent(fits):
     for res in fits:
         sd = np.asarray(res.D_sd)
