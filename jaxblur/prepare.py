@@ -46,6 +46,10 @@ Box = tuple[int, int, int, int]  # a crop of an image: (u0, v0, width, height), 
 
 # The evaluation patch holds the dot's image plus this margin (px) for the fit's moves.
 PATCH_MARGIN_PX = 6.0
+# Patch sides are rounded up to this multiple: the patch keys the fit's compilation, and
+# canonical dots need 40 or 44 px from capture to capture. Pixels beyond the dot's image
+# add zeros: the same fit to the bit, in the same time (docs/results.md).
+PATCH_MULTIPLE = 16
 
 
 @dataclass(frozen=True)
@@ -102,7 +106,9 @@ def problem_sizes(
     patch and a ring that hold each dot's image."""
     substeps = config.substeps or substeps_for(max(moment_step_px(rig, D) for D in paths))
     patch = max(
-        patch_for(cam, target, D, margin_px=PATCH_MARGIN_PX) for D in paths for cam in rig.cameras
+        patch_for(cam, target, D, margin_px=PATCH_MARGIN_PX, multiple=PATCH_MULTIPLE)
+        for D in paths
+        for cam in rig.cameras
     )
     ring = max(ring_for(cam, target, D) for D in paths for cam in rig.cameras)
     return ProblemSizes(int(substeps), int(patch), int(ring))
