@@ -1,18 +1,28 @@
 import json
 import os
+import shutil
+import tempfile
 import time
 
 import jax
 import pytest
 
-import jaxblur  # noqa: F401
+import jaxblur
 from jaxblur.formats import problem
 
 jax.config.update("jax_enable_x64", True)
-# The in-process `jaxblur` commands of the tests compile without the on-disk cache
-# (`jaxblur.enable_compile_cache`): no writes to the user's cache, and the same work
-# wherever the suite runs. test_cli.py tests the cache in subprocesses.
-os.environ["JAXBLUR_CACHE_DIR"] = ""
+# One on-disk compile cache for the session (`jaxblur.enable_compile_cache`), new and
+# empty, removed at the end: the notebooks' kernels and the `jaxblur` subprocesses load
+# what this process compiled for the same sizes; nothing is written to the user's cache,
+# and the suite does the same work wherever it runs. test_cli.py tests the cache itself
+# in subprocesses with folders of their own.
+SESSION_CACHE = tempfile.mkdtemp(prefix="jaxblur-tests-xla-")
+os.environ["JAXBLUR_CACHE_DIR"] = SESSION_CACHE
+jaxblur.enable_compile_cache()
+
+
+def pytest_sessionfinish(session, exitstatus):
+    shutil.rmtree(SESSION_CACHE, ignore_errors=True)
 
 
 @pytest.fixture(autouse=True)

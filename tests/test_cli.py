@@ -438,7 +438,8 @@ def test_demo_prints_the_table(tmp_path, capsys):
 def test_a_second_process_loads_its_compilations_from_the_cache(tmp_path):
     """`jaxblur` keeps compiled functions in $JAXBLUR_CACHE_DIR: the first run of a
     command writes them, a second run of the same work compiles nothing new (no new
-    entry) and writes the same output. Empty, no cache (this suite's setting)."""
+    entry) and writes the same output. Empty, no cache. (This suite's own cache is a
+    folder of the session's, tests/conftest.py.)"""
     cache = tmp_path / "cache"
     env = os.environ | {"JAXBLUR_CACHE_DIR": str(cache)}
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
@@ -455,8 +456,14 @@ def test_a_second_process_loads_its_compilations_from_the_cache(tmp_path):
     assert first  # the renderer's compilations, written
     assert synth(tmp_path / "b") == first  # all loaded: nothing compiled anew
     assert (tmp_path / "a" / "left.png").read_bytes() == (tmp_path / "b" / "left.png").read_bytes()
-    assert os.environ["JAXBLUR_CACHE_DIR"] == ""
-    assert enable_compile_cache() is None
+    off = subprocess.run(
+        [sys.executable, "-c", "import jaxblur; print(jaxblur.enable_compile_cache())"],
+        env=env | {"JAXBLUR_CACHE_DIR": ""},
+        capture_output=True,
+        text=True,
+    )
+    assert off.returncode == 0 and off.stdout.strip() == "None", off.stderr
+    assert str(enable_compile_cache()) == os.environ["JAXBLUR_CACHE_DIR"]  # the session's
 
 
 # ---------------------------------------------------------------------------- a rig's own files
