@@ -128,6 +128,13 @@ class PathModel(eqx.Module):
     # The basis: "poly" (Legendre, the arc's too), "spline" or "free".
     kind: str = eqx.field(static=True)
 
+    def __check_init__(self):
+        if self.kind not in ("poly", "spline", "free"):
+            raise ValueError(
+                f"`PathModel(kind={self.kind!r})` must be 'poly', 'spline' or 'free' (the arc is "
+                "kind 'poly' with `arc` true: `make_path_model('arc', …)`)"
+            )
+
     @property
     def moments(self) -> int:
         return self.basis_D.shape[0]

@@ -240,7 +240,7 @@ def test_psf_score_predicts_the_psf_stage(scene):
         held = solve(p, FitConfig(psf="none"))
         freed = solve(p, FitConfig(psf="fit"))
         if int(held.degree) < 0:  # the arc kept: its problem, as the search builds it
-            arc = dataclasses.replace(p.path, kind="arc")
+            arc = dataclasses.replace(p.path, arc=jnp.ones_like(p.path.arc))
             pin = fit.layout_pins(arc, p.cD0.shape[0], p.cr0.shape[0])
             kept = dataclasses.replace(p, path=arc, pin=fit.with_photometry_pins(pin, p))
         else:

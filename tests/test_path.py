@@ -3,6 +3,9 @@ sub-sample poses against the renderer's interpolation (free poses) and against t
 evaluated at the sub-times, and the elliptic arc against `synth.HelicalPath`, an
 independent implementation of the canonical scenario's helices."""
 
+import dataclasses
+
+import jax
 import numpy as np
 import pytest
 from numpy.polynomial import legendre
@@ -70,6 +73,14 @@ def test_arc_reproduces_a_helix_that_a_quartic_does_not(seed):
     quartic = make_path_model("poly", N, degree=4, substeps=S)
     q = quartic.sub_poses(*quartic.fit_coefficients(r, D))[1]
     assert np.abs(np.asarray(q) - np.asarray(Ds_true)).max() > 1e-3
+    # The arc is the Legendre model with its flag set; traced (as in the fit), the flag
+    # chooses at run time: the concrete models' poses, to rounding.
+    sextic = make_path_model("poly", N, degree=6, substeps=S)
+    assert arc.kind == sextic.kind == "poly" and arc.is_arc() and not sextic.is_arc()
+    poses = jax.jit(lambda m, c, t: m.sub_poses(c, t)[1])
+    np.testing.assert_allclose(poses(arc, cD, cr), Ds, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(poses(sextic, cD, cr), sextic.sub_poses(cD, cr)[1], atol=1e-12)
+    assert np.abs(np.asarray(poses(arc, cD, cr) - poses(sextic, cD, cr))).max() > 1.0
 
 
 def test_arc_shapes_near_zero_span():
@@ -94,3 +105,5 @@ def test_bad_models_are_refused():
         make_path_model("poly", N, substeps=0)
     with pytest.raises(ValueError, match="'arc'"):
         make_path_model("helix", N)
+    with pytest.raises(ValueError, match="make_path_model"):
+        dataclasses.replace(make_path_model("poly", N), kind="arc")
