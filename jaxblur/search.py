@@ -132,7 +132,7 @@ class SearchSettings:
     # places' travel in order along its principal axis (it doubles back on itself) is
     # fitted again from them in that order (`unfolded_start`; the lower AIC kept, the other
     # the dot's `Rival`).
-    fold_ratio: float = 1.5
+    fold_ratio: float = 1.25
     # Threads for a dot's starts; None: the usable CPU cores, at most 4.
     workers: int | None = None
 

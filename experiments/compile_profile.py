@@ -1,0 +1,113 @@
+"""Where a fresh process's first fit spends its compile time: XLA compilations by program.
+
+One canonical dot (`jaxblur.synth.synthesize`, one target) fitted by `fit_capture` in this
+process without the on-disk cache, then fitted again (warm). JAX's compile log
+(`jax_log_compiles`) names every program it compiles and how long XLA took; the programs
+are listed by their summed compile time, the many one-operation programs of eager code
+(`jit(add)`, `jit(dynamic_slice)`, …) among them.
+
+    python experiments/compile_profile.py                # 10 px, seed 0, 16 moments
+    python experiments/compile_profile.py --blur 30 --top 20
+
+The last printed line is one JSON object: first_fit_s, warm_fit_s, compilations, xla_s
+(their summed XLA time), lowering_s, and by_program ({name: [count, seconds]}, the `--top`
+longest).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import logging
+import re
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import jax
+
+_XLA = re.compile(r"Finished XLA compilation of (.*?) in ([0-9.e+-]+) sec")
+_LOWER = re.compile(r"Finished jaxpr to MLIR module conversion (.*?) in ([0-9.e+-]+) sec")
+
+
+class _Log(logging.Handler):
+    """Keeps (kind, program, seconds) of JAX's compile log lines."""
+
+    def __init__(self):
+        super().__init__(logging.DEBUG)
+        self.records: list[tuple[str, str, float]] = []
+
+    def emit(self, record):
+        msg = record.getMessage()
+        for kind, pattern in (("xla", _XLA), ("lower", _LOWER)):
+            m = pattern.search(msg)
+            if m:
+                self.records.append((kind, m.group(1), float(m.group(2))))
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--blur", type=float, default=10.0, help="blur of the dot (px)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--moments", type=int, default=16)
+    ap.add_argument("--top", type=int, default=12, help="programs listed")
+    args = ap.parse_args(argv)
+    if jax.config.jax_compilation_cache_dir:
+        print(f"WARNING: the persistent cache is on ({jax.config.jax_compilation_cache_dir})")
+
+    log = _Log()
+    jax.config.update("jax_log_compiles", True)
+    for name in ("jax._src.dispatch", "jax._src.interpreters.pxla", "jax._src.compiler"):
+        logger = logging.getLogger(name)
+        logger.addHandler(log)
+        logger.setLevel(logging.DEBUG)
+        logger.propagate = False  # counted here, not printed
+
+    from jaxblur import Settings, fit_capture
+    from jaxblur.io import load_capture
+    from jaxblur.synth import synthesize
+
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        synthesize(Path(tmp) / "cap", seed=args.seed, blur_px=args.blur, moments=args.moments)
+        capture = load_capture(Path(tmp) / "cap")
+        start = len(log.records)
+        t0 = time.perf_counter()
+        fit_capture(capture, Settings())
+        t1 = time.perf_counter()
+        fit_capture(capture, Settings())
+        t2 = time.perf_counter()
+    records = log.records[start:]
+    jax.config.update("jax_log_compiles", False)
+
+    by = collections.defaultdict(lambda: [0, 0.0])
+    for kind, program, secs in records:
+        if kind == "xla":
+            by[program][0] += 1
+            by[program][1] += secs
+    top = sorted(by.items(), key=lambda kv: -kv[1][1])[: args.top]
+    xla = [r for r in records if r[0] == "xla"]
+    figures = {
+        "first_fit_s": round(t1 - t0, 2),
+        "warm_fit_s": round(t2 - t1, 3),
+        "compilations": len(xla),
+        "xla_s": round(sum(r[2] for r in xla), 2),
+        "lowering_s": round(sum(r[2] for r in records if r[0] == "lower"), 2),
+        "by_program": {name: [n, round(s, 2)] for name, (n, s) in top},
+    }
+    print(f"{args.blur:g} px, seed {args.seed}, {args.moments} moments, {jax.devices()[0]}")
+    print(
+        f"first fit {figures['first_fit_s']} s (warm {figures['warm_fit_s']} s): "
+        f"{figures['compilations']} compilations, XLA {figures['xla_s']} s, "
+        f"lowering {figures['lowering_s']} s"
+    )
+    for name, (n, s) in top:
+        print(f"  {n:4d} × {s:7.2f} s  {name}")
+    print(json.dumps(figures))
+    return figures
+
+
+if __name__ == "__main__":
+    main()
