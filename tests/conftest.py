@@ -12,10 +12,10 @@ from jaxblur.formats import problem
 
 jax.config.update("jax_enable_x64", True)
 # One on-disk compile cache for the session (`jaxblur.enable_compile_cache`), new and
-# empty, removed at the end: the notebooks' kernels and the `jaxblur` subprocesses load
-# what this process compiled for the same sizes; nothing is written to the user's cache,
-# and the suite does the same work wherever it runs. test_cli.py tests the cache itself
-# in subprocesses with folders of their own.
+# empty, removed at the end: the `jaxblur` commands that tests and notebooks run in
+# subprocesses load what this process compiled for the same sizes; nothing is written to
+# the user's cache, and the suite does the same work wherever it runs. test_cli.py tests
+# the cache itself in subprocesses with folders of their own.
 SESSION_CACHE = tempfile.mkdtemp(prefix="jaxblur-tests-xla-")
 os.environ["JAXBLUR_CACHE_DIR"] = SESSION_CACHE
 jaxblur.enable_compile_cache()
