@@ -8,10 +8,12 @@ are listed by their summed compile time, the many one-operation programs of eage
 
     python experiments/compile_profile.py                # 10 px, seed 0, 16 moments
     python experiments/compile_profile.py --blur 30 --top 20
+    python experiments/compile_profile.py --then-seed 1  # and a second capture after it
 
 The last printed line is one JSON object: first_fit_s, warm_fit_s, compilations, xla_s
 (their summed XLA time), lowering_s, and by_program ({name: [count, seconds]}, the `--top`
-longest).
+longest); with `--then-seed S` also second_capture: the same for a capture of the same
+kind (seed S, same blur) fitted next in this process, what it compiles anew.
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--moments", type=int, default=16)
     ap.add_argument("--top", type=int, default=12, help="programs listed")
+    ap.add_argument("--then-seed", type=int, default=None, help="a second capture's seed")
     args = ap.parse_args(argv)
     if jax.config.jax_compilation_cache_dir:
         print(f"WARNING: the persistent cache is on ({jax.config.jax_compilation_cache_dir})")
@@ -79,7 +82,21 @@ def main(argv: list[str] | None = None) -> dict:
         t1 = time.perf_counter()
         fit_capture(capture, Settings())
         t2 = time.perf_counter()
-    records = log.records[start:]
+        records = log.records[start:]
+        second = None
+        if args.then_seed is not None:
+            folder = Path(tmp) / "second"
+            synthesize(folder, seed=args.then_seed, blur_px=args.blur, moments=args.moments)
+            start = len(log.records)
+            t3 = time.perf_counter()
+            fit_capture(load_capture(folder), Settings())
+            xla2 = [r for r in log.records[start:] if r[0] == "xla"]
+            second = {
+                "seed": args.then_seed,
+                "fit_s": round(time.perf_counter() - t3, 2),
+                "compilations": len(xla2),
+                "xla_s": round(sum(r[2] for r in xla2), 2),
+            }
     jax.config.update("jax_log_compiles", False)
 
     by = collections.defaultdict(lambda: [0, 0.0])
@@ -97,6 +114,8 @@ def main(argv: list[str] | None = None) -> dict:
         "lowering_s": round(sum(r[2] for r in records if r[0] == "lower"), 2),
         "by_program": {name: [n, round(s, 2)] for name, (n, s) in top},
     }
+    if second is not None:
+        figures["second_capture"] = second
     print(f"{args.blur:g} px, seed {args.seed}, {args.moments} moments, {jax.devices()[0]}")
     print(
         f"first fit {figures['first_fit_s']} s (warm {figures['warm_fit_s']} s): "
@@ -105,6 +124,11 @@ def main(argv: list[str] | None = None) -> dict:
     )
     for name, (n, s) in top:
         print(f"  {n:4d} × {s:7.2f} s  {name}")
+    if second is not None:
+        print(
+            f"then seed {second['seed']}: {second['fit_s']} s, {second['compilations']} "
+            f"compilations, XLA {second['xla_s']} s"
+        )
     print(json.dumps(figures))
     return figures
 
