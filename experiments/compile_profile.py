@@ -49,6 +49,12 @@ class _Log(logging.Handler):
                 self.records.append((kind, m.group(1), float(m.group(2))))
 
 
+def _xla(records) -> tuple[int, float]:
+    """The XLA compilations among log records, and their summed seconds."""
+    secs = [s for kind, _, s in records if kind == "xla"]
+    return len(secs), round(sum(secs), 2)
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--blur", type=float, default=10.0, help="blur of the dot (px)")
@@ -90,12 +96,12 @@ def main(argv: list[str] | None = None) -> dict:
             start = len(log.records)
             t3 = time.perf_counter()
             fit_capture(load_capture(folder), Settings())
-            xla2 = [r for r in log.records[start:] if r[0] == "xla"]
+            n2, s2 = _xla(log.records[start:])
             second = {
                 "seed": args.then_seed,
                 "fit_s": round(time.perf_counter() - t3, 2),
-                "compilations": len(xla2),
-                "xla_s": round(sum(r[2] for r in xla2), 2),
+                "compilations": n2,
+                "xla_s": s2,
             }
     jax.config.update("jax_log_compiles", False)
 
@@ -105,12 +111,12 @@ def main(argv: list[str] | None = None) -> dict:
             by[program][0] += 1
             by[program][1] += secs
     top = sorted(by.items(), key=lambda kv: -kv[1][1])[: args.top]
-    xla = [r for r in records if r[0] == "xla"]
+    n, xla_s = _xla(records)
     figures = {
         "first_fit_s": round(t1 - t0, 2),
         "warm_fit_s": round(t2 - t1, 3),
-        "compilations": len(xla),
-        "xla_s": round(sum(r[2] for r in xla), 2),
+        "compilations": n,
+        "xla_s": xla_s,
         "lowering_s": round(sum(r[2] for r in records if r[0] == "lower"), 2),
         "by_program": {name: [n, round(s, 2)] for name, (n, s) in top},
     }

@@ -480,11 +480,12 @@ def unfolded_start(D: Float[np.ndarray, "N 3"]) -> tuple[np.ndarray, float]:
     c = D.mean(axis=0)
     _, _, Vt = np.linalg.svd(D - c, full_matrices=False)
     ordered = D[np.argsort((D - c) @ Vt[0], kind="stable")]
-    travel = float(np.sum(np.linalg.norm(np.diff(ordered, axis=0), axis=-1)))
-    ratio = (
-        float(np.sum(np.linalg.norm(np.diff(D, axis=0), axis=-1))) / travel if travel > 0 else 1.0
-    )
-    return ordered, ratio
+
+    def travel(P):
+        return float(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=-1)))
+
+    sorted_travel = travel(ordered)
+    return ordered, travel(D) / sorted_travel if sorted_travel > 0 else 1.0
 
 
 def _pair_tilts(rig, left: FitResult, right: FitResult, min_deg: float):
