@@ -28,10 +28,10 @@ from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
 
 import cv2
-import equinox as eqx
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
+from ._exported import persistent_jit
 from .camera import StereoRig
 from .render import moment_times
 from .rotation import normal_to_euler, skew
@@ -411,12 +411,12 @@ def essential_matrix(rig: StereoRig) -> Float[np.ndarray, "3 3"]:
 # The camera's Newton undistortion and Gauss–Newton triangulation are loops (while_loop, scan):
 # called eagerly, JAX traces and compiles them again on every call (seconds each). Jitted here,
 # with the point count padded to a power of two, they compile once per size class.
-@eqx.filter_jit
+@persistent_jit
 def _undistort_jit(cam, uv):
     return cam.undistort_pixels(uv)
 
 
-@eqx.filter_jit
+@persistent_jit
 def _triangulate_jit(rig, uv_left, uv_right):
     return rig.triangulate(uv_left, uv_right)
 

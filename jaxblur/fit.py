@@ -46,6 +46,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int, PyTree
 
+from ._exported import persistent_jit
 from .autodiff import all_zero, instantiate, is_zero
 from .path import ARC_ROWS, PathModel
 from .render import (
@@ -633,14 +634,14 @@ def _bound(problem: FitProblem, result: FitResult) -> tuple[FitResult, Array]:
     return dataclasses.replace(result, D_cov=D_cov, D_sd=D_sd, V_sd=V_sd, crlb_mm=crlb), gain
 
 
-_stage_jit = eqx.filter_jit(_fit_one)
+_stage_jit = persistent_jit(_fit_one)
 _stage_batch_jit = eqx.filter_jit(jax.vmap(_fit_one, in_axes=(0, None, None)))
 # The uncertainty is a separate compilation, run once on the fit that is kept: a
 # Jacobian, two eigendecompositions and a Monte Carlo, which the staged fits would
 # otherwise pay at every stage.
-_bound_jit = eqx.filter_jit(_bound)
+_bound_jit = persistent_jit(_bound)
 _bound_batch_jit = eqx.filter_jit(jax.vmap(_bound))
-_coverage_jit = eqx.filter_jit(mean_coverage)
+_coverage_jit = persistent_jit(mean_coverage)
 
 
 def fit_stage(problem: FitProblem, config: FitConfig, stop: Stopping) -> FitResult:

@@ -15,12 +15,12 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Float
 
+from ._exported import persistent_jit
 from .camera import StereoRig
 from .detect import Crop, DetectionError, Target, find_targets, initial_path
 from .fit import FitConfig, FitProblem, coverage, layout_pins, psf_pins
@@ -292,7 +292,7 @@ def monocular(
     )
 
 
-@eqx.filter_jit
+@persistent_jit
 def _view_points(rig, camera, left_px, right_px, D):
     # Jitted: run eagerly, the triangulation and the iterative undistortion compiled their
     # loops anew on every call. `camera` (0 or 1) is an array, so that one compilation

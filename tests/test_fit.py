@@ -181,10 +181,15 @@ def test_the_arc_stage_runs_the_polynomial_stages_compiled_fit(scene, fits):
     poly = fit.fit_stage(p, FitConfig(), stop)
     arc = _as_arc(p, poly)
     assert not bool(p.path.arc) and bool(arc.path.arc)
-    lowered = [fit._stage_jit.lower(q, FitConfig(), stop).as_text() for q in (p, arc)]
-    assert lowered[0] == lowered[1]
+    lowered = [fit._stage_jit.lower(q, FitConfig(), stop) for q in (p, arc)]
+    assert lowered[0].as_text() == lowered[1].as_text()
     out = fit.fit_stage(arc, FitConfig(), stop)
     assert int(out.degree) == -1 and int(poly.degree) >= 0
+    # `fit_stage` ran the program kept beside the session's compile cache (jax.export,
+    # `jaxblur._exported`): the same numbers as the plain jit's, to the bit.
+    plain = lowered[0].compile()(p, FitConfig(), stop)
+    for name in ("D", "params", "chi2", "steps"):
+        np.testing.assert_array_equal(getattr(plain, name), getattr(poly, name), err_msg=name)
 
 
 def test_uncertainty_is_consistent(fits):

@@ -10,7 +10,6 @@ positions; `patch_shape` and `ring_size` are the sizes the renderer then uses.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 
 import equinox as eqx
@@ -19,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
+from .._exported import persistent_jit
 from ..camera import Camera
 from .target import DotTarget
 
@@ -107,7 +107,10 @@ def make_ray_grid(
         )
     if supersample < 1:
         raise ValueError(f"`make_ray_grid(supersample={supersample})` must be ≥ 1")
-    origin, d, du, dv, ok = _grid_rays(camera, int(u0), int(v0), width, height, supersample)
+    # The position as arrays (traced: one compilation a crop size), the sizes static.
+    origin, d, du, dv, ok = _grid_rays(
+        camera, jnp.asarray(int(u0)), jnp.asarray(int(v0)), width, height, supersample
+    )
     return RayGrid(
         origin=origin,
         dirs=d,
@@ -124,7 +127,7 @@ def make_ray_grid(
 
 # Compiled once per crop size (the position is an argument): run eagerly, the
 # undistortion's Newton loop dispatches op by op and a 64 × 64 crop takes seconds.
-@functools.partial(jax.jit, static_argnums=(3, 4, 5))
+@persistent_jit
 def _grid_rays(camera: Camera, u0, v0, width: int, height: int, supersample: int):
     dtype = camera.fx.dtype
     offs = (jnp.arange(supersample, dtype=dtype) + 0.5) / supersample - 0.5
