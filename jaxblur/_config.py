@@ -8,7 +8,7 @@ environment variable ``JAXBLUR_NO_X64=1`` before importing to leave JAX's settin
 every function then follows the dtype of its inputs.
 
 `enable_compile_cache` (called by the `jaxblur` command, not on import) keeps compiled
-functions on disk between processes.
+functions, and the fit's traced programs, on disk between processes.
 """
 
 import os
@@ -32,10 +32,11 @@ CACHE_MAX_BYTES = 2**30
 
 
 def enable_compile_cache(folder: str | os.PathLike | None = None) -> Path | None:
-    """Keep compiled functions on disk (JAX's persistent compilation cache), so that a
-    new process that fits crops of a size already seen loads the fit instead of
-    compiling it again: `jaxblur fit` on a one-dot capture, 32 s cold, 12 s from the
-    cache (the rest is tracing, which no cache saves). The `jaxblur` command calls this.
+    """Keep compiled functions on disk (JAX's persistent compilation cache), and beside
+    them the fit's traced programs (`jaxblur._exported`), so that a new process that fits
+    crops of a size already seen loads the fit instead of tracing and compiling it again:
+    `jaxblur fit` on a 3-dot capture, 44 s cold, 13 s from the cache (docs/results.md).
+    The `jaxblur` command calls this.
 
     `folder` None: the environment variable ``JAXBLUR_CACHE_DIR`` if set (empty: no
     cache), else ``$XDG_CACHE_HOME/jaxblur/xla`` (``~/.cache/jaxblur/xla``). A cache

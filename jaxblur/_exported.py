@@ -1,8 +1,9 @@
 """Jitted functions whose traced programs are kept on disk beside the compile cache.
 
 JAX's persistent compilation cache saves XLA's work, but every new process still traces
-and lowers each program before it can look it up: for the fit's LM stage and its bound,
-5 of the 7 s that a `jaxblur fit` run with a warm cache spends before the first dot fits.
+and lowers each program before it can look it up: a 3-dot fit whose executables all come
+from the cache spent 7.5 s tracing (6 s of it in the LM stage and the bound) and 3.3 s
+lowering, of 19 s (docs/results.md, "Traced programs kept beside the cache").
 `persistent_jit` keeps the lowered program too (`jax.export`, serialised), keyed by the
 call's static arguments and array shapes and by jaxblur's source and the numerical
 packages' versions, so a later process loads the program, and XLA's cache its executable.
@@ -36,7 +37,7 @@ import numpy as np
 _log = logging.getLogger(__name__)
 
 # The exported programs keep at most this many bytes (least recently used go first); a
-# canonical capture's fit leaves ~1 MB of them.
+# canonical capture's fit leaves 0.7 MB of them.
 EXPORT_MAX_BYTES = 2**28
 _FOLDER = "jaxblur-exported"
 _TRACING_FLAGS = (
