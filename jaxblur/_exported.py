@@ -167,8 +167,8 @@ class persistent_jit:  # noqa: N801 (used as a decorator, like eqx.filter_jit)
                     if entry is False:
                         self._loaded[key] = entry
                         return self.jitted(*args, **kwargs)
-                    # The first call compiles (or loads from XLA's cache): under the lock,
-                    # or the search's threads (both views' fits) compile it twice at once.
+                    # The first call compiles (or loads from XLA's cache) under the lock:
+                    # the search's other thread (both views fit at once) waits for it.
                     out = _run(entry, leaves)
                     self._loaded[key] = entry
                     return out
