@@ -68,9 +68,12 @@ def _code_version() -> str:
 
 
 def export_folder() -> Path | None:
-    """Where exported programs go: beside the compile cache in use, or None (no cache)."""
+    """Where exported programs go: beside the compile cache in use, or None (no cache, or
+    one JAX reaches by URL, such as gs://, which is not a local folder)."""
     base = jax.config.jax_compilation_cache_dir
-    return Path(base) / _FOLDER if base else None
+    if not base or "://" in str(base):
+        return None
+    return Path(base) / _FOLDER
 
 
 class _Leaf:
