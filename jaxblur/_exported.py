@@ -158,15 +158,14 @@ class persistent_jit:  # noqa: N801 (used as a decorator, like eqx.filter_jit)
         static_leaves, static_tree = jax.tree.flatten(static)
         key = (in_tree, avals, static_tree, tuple(static_leaves))
         try:
-            hash(key)
-        except TypeError:
+            entry = self._loaded.get(key)
+        except TypeError:  # an unhashable static argument: filter_jit says so
             return self.jitted(*args, **kwargs)
-        entry = self._loaded.get(key)
         if entry is None:
             with self._lock:
                 entry = self._loaded.get(key)
                 if entry is None:
-                    entry = self._load_or_export(folder, key, in_tree, static, leaves)
+                    entry = self._load_or_export(folder, key, static, leaves)
                     if entry is False:
                         self._loaded[key] = entry
                         return self.jitted(*args, **kwargs)
@@ -179,7 +178,8 @@ class persistent_jit:  # noqa: N801 (used as a decorator, like eqx.filter_jit)
             return self.jitted(*args, **kwargs)
         return _run(entry, leaves)
 
-    def _load_or_export(self, folder, key, in_tree, static, leaves):
+    def _load_or_export(self, folder, key, static, leaves):
+        in_tree = key[0]
         try:
             static_bytes = _pickled(static)
         except Exception:  # a static argument that does not pickle: no disk entry
