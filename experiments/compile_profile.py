@@ -9,10 +9,16 @@ are listed by their summed compile time, the many one-operation programs of eage
     python experiments/compile_profile.py                # 10 px, seed 0, 16 moments
     python experiments/compile_profile.py --blur 30 --top 20
     python experiments/compile_profile.py --then-seed 1  # and a second capture after it
+    python experiments/compile_profile.py --capture CAP --cache C   # twice: then cached
+
+`--capture` fits a capture folder instead of the synthetic dot; `--cache` turns jaxblur's
+compile cache on in a folder (`jaxblur.enable_compile_cache`): a second run in a new
+process with the same folder shows what a cached run still pays (XLA's figures are then
+mostly loads from the cache).
 
 The last printed line is one JSON object: first_fit_s, warm_fit_s, compilations, xla_s
 (their summed XLA time), lowering_s, and by_program ({name: [count, seconds]}, the `--top`
-longest); with `--then-seed S` also second_capture: the same for a capture of the same
+longest), tracing_s; with `--then-seed S` also second_capture: the same for a capture of the same
 kind (seed S, same blur) fitted next in this process, what it compiles anew.
 """
 
@@ -32,6 +38,7 @@ import jax
 
 _XLA = re.compile(r"Finished XLA compilation of (.*?) in ([0-9.e+-]+) sec")
 _LOWER = re.compile(r"Finished jaxpr to MLIR module conversion (.*?) in ([0-9.e+-]+) sec")
+_TRACE = re.compile(r"Finished tracing (.*?) for jit in ([0-9.e+-]+) sec")
 
 
 class _Log(logging.Handler):
@@ -43,7 +50,7 @@ class _Log(logging.Handler):
 
     def emit(self, record):
         msg = record.getMessage()
-        for kind, pattern in (("xla", _XLA), ("lower", _LOWER)):
+        for kind, pattern in (("xla", _XLA), ("lower", _LOWER), ("trace", _TRACE)):
             m = pattern.search(msg)
             if m:
                 self.records.append((kind, m.group(1), float(m.group(2))))
@@ -62,9 +69,15 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--moments", type=int, default=16)
     ap.add_argument("--top", type=int, default=12, help="programs listed")
     ap.add_argument("--then-seed", type=int, default=None, help="a second capture's seed")
+    ap.add_argument("--capture", type=Path, default=None, help="fit this capture folder")
+    ap.add_argument("--cache", type=Path, default=None, help="compile cache folder to use")
     args = ap.parse_args(argv)
     if jax.config.jax_compilation_cache_dir:
         print(f"WARNING: the persistent cache is on ({jax.config.jax_compilation_cache_dir})")
+    if args.cache is not None:
+        from jaxblur import enable_compile_cache
+
+        enable_compile_cache(args.cache)
 
     log = _Log()
     jax.config.update("jax_log_compiles", True)
@@ -80,8 +93,9 @@ def main(argv: list[str] | None = None) -> dict:
 
     with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        synthesize(Path(tmp) / "cap", seed=args.seed, blur_px=args.blur, moments=args.moments)
-        capture = load_capture(Path(tmp) / "cap")
+        if args.capture is None:
+            synthesize(Path(tmp) / "cap", seed=args.seed, blur_px=args.blur, moments=args.moments)
+        capture = load_capture(args.capture or Path(tmp) / "cap")
         start = len(log.records)
         t0 = time.perf_counter()
         fit_capture(capture, Settings())
@@ -118,15 +132,17 @@ def main(argv: list[str] | None = None) -> dict:
         "compilations": n,
         "xla_s": xla_s,
         "lowering_s": round(sum(r[2] for r in records if r[0] == "lower"), 2),
+        "tracing_s": round(sum(r[2] for r in records if r[0] == "trace"), 2),
         "by_program": {name: [n, round(s, 2)] for name, (n, s) in top},
     }
     if second is not None:
         figures["second_capture"] = second
-    print(f"{args.blur:g} px, seed {args.seed}, {args.moments} moments, {jax.devices()[0]}")
+    what = args.capture or f"{args.blur:g} px, seed {args.seed}, {args.moments} moments"
+    print(f"{what}, {jax.devices()[0]}" + (f", cache {args.cache}" if args.cache else ""))
     print(
         f"first fit {figures['first_fit_s']} s (warm {figures['warm_fit_s']} s): "
         f"{figures['compilations']} compilations, XLA {figures['xla_s']} s, "
-        f"lowering {figures['lowering_s']} s"
+        f"lowering {figures['lowering_s']} s, tracing {figures['tracing_s']} s"
     )
     for name, (n, s) in top:
         print(f"  {n:4d} × {s:7.2f} s  {name}")

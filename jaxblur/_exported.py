@@ -135,11 +135,16 @@ class persistent_jit:  # noqa: N801 (used as a decorator, like eqx.filter_jit)
     """`eqx.filter_jit(fun)` whose traced program is also kept on disk when a compile
     cache is on (module docstring): arrays are traced, every other argument is static and,
     with the shapes, keys the program. `jitted`: the plain `eqx.filter_jit` (for `lower`,
-    and what runs without a cache)."""
+    and what runs without a cache).
 
-    def __init__(self, fun: Callable):
+    `inline`: inside another trace, call `fun` itself rather than a nested jit (for the
+    search's small glue: on concrete arrays one program, inside a trace the plain
+    function, so the program that traces it is what it was without the wrapper)."""
+
+    def __init__(self, fun: Callable, *, inline: bool = False):
         functools.update_wrapper(self, fun)
         self.fun = fun
+        self.inline = inline
         self.jitted = eqx.filter_jit(fun)
         self._loaded: dict[Any, tuple[Callable, Any]] = {}
         self._lock = threading.Lock()
@@ -151,7 +156,9 @@ class persistent_jit:  # noqa: N801 (used as a decorator, like eqx.filter_jit)
         folder = export_folder()
         dynamic, static = eqx.partition((args, kwargs), eqx.is_array)
         leaves, in_tree = jax.tree.flatten(dynamic)
-        if folder is None or _is_traced(leaves):
+        if _is_traced(leaves):
+            return (self.fun if self.inline else self.jitted)(*args, **kwargs)
+        if folder is None:
             return self.jitted(*args, **kwargs)
         avals = tuple((x.shape, str(x.dtype), bool(getattr(x, "weak_type", False))) for x in leaves)
         # Static arguments compare by equality, as `eqx.filter_jit`'s do.

@@ -424,7 +424,7 @@ def _triangulate_jit(rig, uv_left, uv_right):
 def _padded(uv: np.ndarray) -> tuple[np.ndarray, int]:
     n = uv.shape[0]
     size = max(8, 1 << max(n - 1, 0).bit_length())
-    fill = np.broadcast_to(uv[:1] if n else np.zeros((1, 2)), (size - n, 2))
+    fill = np.broadcast_to(uv[:1] if n else np.zeros((1, uv.shape[1])), (size - n, uv.shape[1]))
     return np.concatenate([uv, fill], axis=0), n
 
 
@@ -473,7 +473,16 @@ def triangulate_np(rig: StereoRig, uv_left, uv_right) -> np.ndarray:
 
 def depths(rig: StereoRig, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The depths (mm) of world points X in the left and in the right camera."""
-    return np.asarray(rig.left.depth(X), float), np.asarray(rig.right.depth(X), float)
+    X = np.asarray(X, dtype=np.float64)
+    padded, n = _padded(X.reshape(-1, 3))
+    zl, zr = _depths_jit(rig, padded)
+    return tuple(np.asarray(z, float)[:n].reshape(X.shape[:-1]) for z in (zl, zr))
+
+
+@persistent_jit
+def _depths_jit(rig, X):
+    # Eagerly, a dozen one-operation programs for each new number of points.
+    return rig.left.depth(X), rig.right.depth(X)
 
 
 def _size_ratios(rig: StereoRig, bl: Blob, br: Blob, X, radius_mm: float) -> tuple[float, float]:

@@ -253,17 +253,19 @@ _N_PHOT = 3
 _SCALE_PSF = 0.1
 
 
-def _phot_scale(problem: FitProblem):
-    s = problem.sigma[:, None]
+def _phot_scale(sigma):
+    s = sigma[:, None]
     return jnp.concatenate([s, 10.0 * s, jnp.full_like(s, _SCALE_PSF)], axis=1)
 
 
 def unpack(z, problem: FitProblem):
-    K = problem.cD0.shape[0]
-    Kr = problem.cr0.shape[0]
-    cD = z[: 3 * K].reshape(K, 3) * problem.scale_D
+    return _unpack(z, problem.scale_D, problem.sigma, problem.cD0.shape[0], problem.cr0.shape[0])
+
+
+def _unpack(z, scale_D, sigma, K: int, Kr: int):
+    cD = z[: 3 * K].reshape(K, 3) * scale_D
     cr = z[3 * K : 3 * K + 2 * Kr].reshape(Kr, 2) * _SCALE_R
-    ph = z[3 * K + 2 * Kr :].reshape(2, _N_PHOT) * _phot_scale(problem)
+    ph = z[3 * K + 2 * Kr :].reshape(2, _N_PHOT) * _phot_scale(sigma)
     return cD, cr, ph
 
 
@@ -272,7 +274,7 @@ def pack(cD, cr, ph, problem: FitProblem):
         [
             (cD / problem.scale_D).ravel(),
             (cr / _SCALE_R).ravel(),
-            (ph / _phot_scale(problem)).ravel(),
+            (ph / _phot_scale(problem.sigma)).ravel(),
         ]
     )
 
@@ -694,6 +696,14 @@ def psf_index(P: int) -> np.ndarray:
     return P - 2 * _N_PHOT + 2 + _N_PHOT * np.arange(2)
 
 
+# The search's glue below runs on concrete arrays between its stages: one program each
+# (kept beside the compile cache) instead of a dozen one-operation programs a call; inside
+# another trace, the plain function. They take the problem's small arrays, not the problem
+# (its crops' offsets are static and would key a program per dot).
+_glue = functools.partial(persistent_jit, inline=True)
+
+
+@_glue
 def psf_pins(pin: Array, free: bool) -> Array:
     """`pin` with both cameras' PSF variances free or held (batched or not)."""
     return pin.at[..., psf_index(pin.shape[-1])].set(0.0 if free else PIN)
@@ -701,23 +711,34 @@ def psf_pins(pin: Array, free: bool) -> Array:
 
 def with_photometry_pins(pin: Array, problem: FitProblem) -> Array:
     """`pin` with the photometry's pins (the PSF held or not) kept from `problem`'s."""
+    return _photometry_pins(pin, problem.pin)
+
+
+@_glue
+def _photometry_pins(pin, kept):
     n = 2 * _N_PHOT
-    return pin.at[..., -n:].set(problem.pin[..., -n:])
+    return pin.at[..., -n:].set(kept[..., -n:])
 
 
 def degree_pins(problem: FitProblem, degree) -> Array:
     """Pins for the Legendre position coefficients of order > degree: an int, or one per
     batch member (a batched result's `degree`); batched or not."""
-    K = problem.cD0.shape[-2]
-    Kr = problem.cr0.shape[-2]
+    # The degree as an array: one program serves every degree.
+    K, Kr = problem.cD0.shape[-2], problem.cr0.shape[-2]
+    return _degree_pins(problem.pin, jnp.asarray(degree), K, Kr)
+
+
+@_glue
+def _degree_pins(kept, degree, K: int, Kr: int):
     # Tilt and photometry entries get order −1: never pinned by the degree (the PSF's
     # pins, if held, are kept).
     orders = np.concatenate([np.repeat(np.arange(K), 3), np.full(2 * Kr + 2 * _N_PHOT, -1)])
     pin = jnp.where(orders > jnp.asarray(degree)[..., None], PIN, 0.0)
-    pin = jnp.broadcast_to(pin.astype(problem.pin.dtype), problem.pin.shape)
-    return with_photometry_pins(pin, problem)
+    pin = jnp.broadcast_to(pin.astype(kept.dtype), kept.shape)
+    return _photometry_pins(pin, kept)
 
 
+@_glue
 def select(mask, new, old):
     """Elementwise choice between two pytrees of (batched or single) results."""
 
@@ -729,9 +750,17 @@ def select(mask, new, old):
 
 def warm_start(problem: FitProblem, result: FitResult) -> FitProblem:
     """The problem started where `result` ended (batched or not)."""
-    split = jax.vmap(unpack) if result.params.ndim > 1 else unpack
-    cD, cr, ph = split(result.params, problem)
+    K, Kr = problem.cD0.shape[-2], problem.cr0.shape[-2]
+    cD, cr, ph = _split(result.params, problem.scale_D, problem.sigma, K, Kr)
     return dataclasses.replace(problem, cD0=cD, cr0=cr, phot0=ph)
+
+
+@_glue
+def _split(params, scale_D, sigma, K: int, Kr: int):
+    """`unpack` of one or a batch of parameter vectors."""
+    if params.ndim > 1:
+        return jax.vmap(lambda z, s, g: _unpack(z, s, g, K, Kr))(params, scale_D, sigma)
+    return _unpack(params, scale_D, sigma, K, Kr)
 
 
 # ----------------------------------------------------------------------------- batches

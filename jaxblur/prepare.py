@@ -27,6 +27,7 @@ from .fit import FitConfig, FitProblem, coverage, layout_pins, psf_pins
 from .io import Capture
 from .path import make_path_model
 from .render import DotTarget, make_ray_grid, patch_for, ring_for, substeps_for
+from .render.rays import project_points
 
 __all__ = [
     "Box",
@@ -90,7 +91,7 @@ def moment_step_px(rig: StereoRig, D: np.ndarray) -> float:
     (what `render.substeps_for` needs to choose the exposure sub-samples)."""
     step = 0.0
     for cam in rig.cameras:
-        uv = np.asarray(cam.project(jnp.asarray(D)))
+        uv = project_points(cam, D)
         step = max(step, float(np.max(np.linalg.norm(np.diff(uv, axis=0), axis=-1), initial=0.0)))
     return step
 

@@ -104,6 +104,28 @@ def test_calls_inside_a_trace_and_without_a_cache_are_filter_jit(sqrt_fn, monkey
     assert _entries("_newton_sqrt") == []
 
 
+def _axpy(a, x, y):
+    return a * x + y
+
+
+def test_inline_glue_is_one_program_on_arrays_and_the_plain_function_when_traced():
+    """`inline=True` (the search's glue, `fit.select` and the pins): called on arrays, one
+    exported program; traced into another program, no nested jit in its jaxpr, so the
+    large programs it is traced into are what they were without the wrapper."""
+    for p in _entries("_axpy"):
+        p.unlink()
+    glue, nested = persistent_jit(_axpy, inline=True), persistent_jit(_axpy)
+    a, x, y = jnp.asarray(2.0), jnp.arange(3.0), jnp.ones(3)
+    np.testing.assert_array_equal(glue(a, x, y), [1.0, 3.0, 5.0])
+    assert len(_entries("_axpy")) == 1
+    inner = jax.make_jaxpr(lambda *v: glue(*v))(a, x, y)
+    assert not {"jit", "pjit"} & {e.primitive.name for e in inner.jaxpr.eqns}
+    plain = jax.make_jaxpr(lambda *v: _axpy(*v))(a, x, y)
+    assert str(inner) == str(plain)
+    outer = jax.make_jaxpr(lambda *v: nested(*v))(a, x, y)
+    assert [e.primitive.name for e in outer.jaxpr.eqns] in (["jit"], ["pjit"])  # by jax version
+
+
 def test_entries_past_the_byte_limit_go_least_recently_used_first(tmp_path):
     for i, name in enumerate(["old", "mid", "new"]):
         p = tmp_path / f"{name}.jaxexport"

@@ -177,8 +177,8 @@ def _radius_px(camera: Camera, target: DotTarget, D) -> float:
     e = e / np.linalg.norm(e, axis=-1, keepdims=True)
     rad = float(target.radius_mm)
     pts = D[:, None, :] + rad * e[None]
-    uv_c = np.asarray(_project(camera, jnp.asarray(D)))
-    uv_e = np.asarray(_project(camera, jnp.asarray(pts)))
+    uv_c = project_points(camera, D)
+    uv_e = project_points(camera, pts)
     r_px = float(np.nanmax(np.linalg.norm(uv_e - uv_c[:, None, :], axis=-1)))
     if not np.isfinite(r_px):
         raise ValueError("a position projects to no finite pixel (behind the camera?)")
@@ -235,9 +235,15 @@ def ring_for(
     return _ring_pixels(2.0 * math.pi * r_px, supersample)
 
 
-@jax.jit
+@persistent_jit
 def _project(camera: Camera, X):
     return camera.project(X)
+
+
+def project_points(camera: Camera, X: Float[ArrayLike, "*N 3"]) -> np.ndarray:
+    """`camera.project` of concrete points, jitted (eagerly, a dozen one-operation
+    programs), as a NumPy array. For the sizes chosen outside the fit."""
+    return np.asarray(_project(camera, jnp.asarray(np.asarray(X, dtype=float))))
 
 
 def patch_shape(grid: RayGrid) -> tuple[int, int]:
