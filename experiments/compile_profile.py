@@ -17,9 +17,9 @@ process with the same folder shows what a cached run still pays (XLA's figures a
 mostly loads from the cache).
 
 The last printed line is one JSON object: first_fit_s, warm_fit_s, compilations, xla_s
-(their summed XLA time), lowering_s, and by_program ({name: [count, seconds]}, the `--top`
-longest), tracing_s; with `--then-seed S` also second_capture: the same for a capture of the same
-kind (seed S, same blur) fitted next in this process, what it compiles anew.
+(their summed XLA time), lowering_s, tracing_s, and by_program ({name: [count, seconds]},
+the `--top` longest); with `--then-seed S` also second_capture: the same for a capture of
+the same kind (seed S, same blur) fitted next in this process, what it compiles anew.
 """
 
 from __future__ import annotations

@@ -153,11 +153,11 @@ class persistent_jit:  # noqa: N801 (used as a decorator, like eqx.filter_jit)
         return self.jitted.lower(*args, **kwargs)
 
     def __call__(self, *args, **kwargs):
-        folder = export_folder()
         dynamic, static = eqx.partition((args, kwargs), eqx.is_array)
         leaves, in_tree = jax.tree.flatten(dynamic)
         if _is_traced(leaves):
             return (self.fun if self.inline else self.jitted)(*args, **kwargs)
+        folder = export_folder()
         if folder is None:
             return self.jitted(*args, **kwargs)
         avals = tuple((x.shape, str(x.dtype), bool(getattr(x, "weak_type", False))) for x in leaves)

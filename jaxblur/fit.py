@@ -733,7 +733,7 @@ def _degree_pins(kept, degree, K: int, Kr: int):
     # Tilt and photometry entries get order −1: never pinned by the degree (the PSF's
     # pins, if held, are kept).
     orders = np.concatenate([np.repeat(np.arange(K), 3), np.full(2 * Kr + 2 * _N_PHOT, -1)])
-    pin = jnp.where(orders > jnp.asarray(degree)[..., None], PIN, 0.0)
+    pin = jnp.where(orders > degree[..., None], PIN, 0.0)
     pin = jnp.broadcast_to(pin.astype(kept.dtype), kept.shape)
     return _photometry_pins(pin, kept)
 
