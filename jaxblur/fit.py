@@ -74,6 +74,9 @@ __all__ = [
     "coverage",
     "stack_problems",
     "pad_batch",
+    "batch_bucket",
+    "batch_sharding",
+    "placed",
     "shard",
     # The parameter layout, for the search's stages.
     "PIN",
@@ -785,17 +788,49 @@ def pad_batch(tree: PyTree, pad: int) -> PyTree:
     return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), tree)
 
 
-def shard(problems: FitProblem, devices=None) -> tuple[FitProblem, int]:
-    """A stacked batch split over `devices` (default: this process's, `jax.local_devices()`)
-    along axis 0 with a `NamedSharding`, padded to a multiple of the device count
-    (`pad_batch`). Returns (the sharded batch, the padding to drop from its results).
-    Across hosts (`jax.distributed`) each process fits its own dots (a sequence's frames
-    are shared out by process): the search's control flow differs from dot to dot, so the
-    processes cannot run one program in lockstep."""
+def batch_bucket(size: int, devices: int = 1) -> int:
+    """The batch size a batch of `size` problems is padded to: `devices` times the power
+    of two at or above its share of each device. Each batch size compiles the vmapped fit
+    again (seconds a program), and a search's batches shrink as dots leave its later
+    stages; with buckets a run compiles at most log2(size) + 1 sizes of each program."""
+    per_device = -(-size // devices)
+    return devices * (1 << max(per_device - 1, 0).bit_length())
+
+
+def batch_sharding(devices=None):
+    """The sharding of a stacked batch: axis 0 split over `devices` (default: this
+    process's, `jax.local_devices()`)."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     devices = list(jax.local_devices() if devices is None else devices)
-    pad = (-jax.tree.leaves(problems)[0].shape[0]) % len(devices)
-    mesh = Mesh(np.array(devices), ("batch",))
-    sharding = NamedSharding(mesh, PartitionSpec("batch"))
-    return jax.device_put(pad_batch(problems, pad), sharding), pad
+    return NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+
+
+def placed(tree: PyTree, sharding) -> PyTree:
+    """Every array leaf of a stacked batch (problems or results) on `sharding`, weak types
+    made strong. The vmapped programs are keyed by their inputs' shardings and weak types
+    as well as their shapes: the search's glue hands back uncommitted (or weakly typed: a
+    Python 0 in a `where`) arrays, and each mixture would compile the fit again."""
+
+    def put(x):
+        if not isinstance(x, jax.Array | np.ndarray):
+            return x
+        if getattr(x, "weak_type", False):
+            x = x.astype(x.dtype)
+        return jax.device_put(x, sharding)
+
+    return jax.tree.map(put, tree)
+
+
+def shard(problems: FitProblem, devices=None, size: int = 0) -> tuple[FitProblem, int]:
+    """A stacked batch split over `devices` (default: this process's, `jax.local_devices()`)
+    along axis 0 (`batch_sharding`), padded (`pad_batch`, the last problem repeated) to
+    the `batch_bucket` of its size or of `size`, whichever is larger. Returns (the sharded
+    batch, the padding to drop from its results).
+    Across hosts (`jax.distributed`) each process fits its own dots (a sequence's frames
+    are shared out by process): the search's control flow differs from dot to dot, so the
+    processes cannot run one program in lockstep."""
+    devices = list(jax.local_devices() if devices is None else devices)
+    n = jax.tree.leaves(problems)[0].shape[0]
+    pad = batch_bucket(max(n, size), len(devices)) - n
+    return placed(pad_batch(problems, pad), batch_sharding(devices)), pad

@@ -113,7 +113,7 @@ def _fit_pass(
     gain = float(prep.gain) if prep.gain else None
     n = len(prep.problems)
     if settings.batch:
-        groups, run = [list(range(n))], as_batch(cfg, search)
+        groups, run = [list(range(n))], as_batch(cfg, search, size=n)
     else:
         groups, run = [[k] for k in range(n)], one_by_one(cfg, search)
     fitted: list[FittedTarget] = []
@@ -301,6 +301,13 @@ def fit_capture(
     """
     settings = Settings() if settings is None else settings
     on_dot = on_dot or (lambda event: None)
+    if settings.batch and jax.default_backend() == "cpu":
+        warnings.warn(
+            "a vmapped batch (--batch, Settings.batch) on CPU is no faster than dot by dot, "
+            "and on some captures XLA's CPU runtime never returns from it (docs/results.md, "
+            "'Fit'): batches are for accelerators",
+            stacklevel=2,
+        )
     auto = settings.gain == "auto"
     prep = prepare_capture(
         capture,

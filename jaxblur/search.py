@@ -39,6 +39,7 @@ from .fit import (
     FitProblem,
     FitResult,
     Stopping,
+    batch_sharding,
     bound,
     bound_batch,
     degree_pins,
@@ -46,6 +47,7 @@ from .fit import (
     fit_stage_batch,
     layout_pins,
     pad_batch,
+    placed,
     psf_pins,
     select,
     shard,
@@ -340,14 +342,26 @@ def fit_batch(
     best: FitResult | None = None,
     search: SearchSettings = SearchSettings(),
     devices=None,
+    size: int = 0,
 ) -> FitResult:
     """`solve` on a stacked batch of problems (`fit.stack_problems`), vmapped and sharded
     over `devices` (`fit.shard`; default this process's, `jax.local_devices()`); `best` a
-    stacked result of the same batch."""
+    stacked result of the same batch. The batch is padded to the `fit.batch_bucket` of its
+    size or of `size` (a runner's largest batch: then every smaller batch of the run
+    shares its programs), and every stage's inputs are placed alike (`fit.placed`), so
+    that each program compiles once for a bucket."""
     b = jax.tree.leaves(problems)[0].shape[0]
-    problems, pad = shard(problems, devices)
-    best = None if best is None else pad_batch(best, pad)
-    out = _staged(fit_stage_batch, bound_batch, problems, config, plan, best, search)
+    problems, pad = shard(problems, devices, size)
+    sharding = batch_sharding(devices)
+    best = None if best is None else placed(pad_batch(best, pad), sharding)
+
+    def stage(p, cfg, stop):
+        return fit_stage_batch(placed(p, sharding), cfg, stop)
+
+    def bounds(p, r):
+        return bound_batch(placed(p, sharding), placed(r, sharding))
+
+    out = _staged(stage, bounds, problems, config, plan, best, search)
     return jax.tree.map(lambda x: x[:b], out)
 
 
@@ -364,13 +378,15 @@ def one_by_one(config: FitConfig, search: SearchSettings) -> Runner:
     return run
 
 
-def as_batch(config: FitConfig, search: SearchSettings) -> Runner:
-    """A `Runner` that solves the problems as one batch (`fit_batch`)."""
+def as_batch(config: FitConfig, search: SearchSettings, size: int = 0) -> Runner:
+    """A `Runner` that solves the problems as one batch (`fit_batch`), padded to the
+    bucket of `size` at least (the pass's dot count: one compilation of each program for
+    all the pass's batches, the later, smaller ones included)."""
 
     def run(problems, plan, best=None):
         if best is not None:
             best = jax.tree.map(lambda *xs: jnp.stack(xs), *best)
-        res = fit_batch(stack_problems(problems), config, plan, best=best, search=search)
+        res = fit_batch(stack_problems(problems), config, plan, best=best, search=search, size=size)
         return [jax.tree.map(lambda x, k=k: x[k], res) for k in range(len(problems))]
 
     return run

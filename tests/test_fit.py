@@ -437,6 +437,28 @@ def test_capture_problems_share_one_patch_and_stack(scene):
         stack_problems([problems[0], dataclasses.replace(problems[1], crops=crops)])
 
 
+def test_a_batch_is_padded_to_its_bucket_and_placed_alike():
+    """Batches pad to `devices` × a power of two (at most log2(n) + 1 sizes for a run of n
+    dots), and `placed` commits every leaf to the batch's sharding with a strong type: the
+    vmapped programs are keyed by both."""
+    from jaxblur.fit import batch_bucket, batch_sharding, placed, shard
+
+    assert [batch_bucket(n) for n in range(1, 10)] == [1, 2, 4, 4, 8, 8, 8, 8, 16]
+    assert [batch_bucket(n, 2) for n in (1, 2, 3, 5)] == [2, 2, 4, 8]
+    assert [batch_bucket(n, 3) for n in (1, 3, 4, 7)] == [3, 3, 6, 12]
+    tree = {"a": jnp.arange(3.0), "b": jnp.zeros((3, 2)) + 1}
+    batch, pad = shard(tree)
+    assert pad == 1 and batch["a"].shape == (4,) and float(batch["a"][3]) == 2.0
+    batch, pad = shard(tree, size=5)
+    assert pad == 5 and batch["b"].shape == (8, 2)
+    sharding = batch_sharding()
+    weak = jnp.where(jnp.arange(4) > 1, 0, 1.0)  # a Python 0 in a `where` types it weakly
+    assert weak.weak_type
+    out = placed({"w": weak, "n": np.arange(4), "s": "static"}, sharding)
+    assert not out["w"].weak_type and out["w"].sharding == sharding
+    assert out["n"].committed and out["n"].sharding == sharding and out["s"] == "static"
+
+
 def test_sharded_batch_equals_single_fits(scene, fits):
     """`fit_batch(stack_problems(...))` over 2 devices gives each dot's `solve` result.
 
