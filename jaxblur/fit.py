@@ -797,7 +797,7 @@ def batch_bucket(size: int, devices: int = 1) -> int:
     return devices * (1 << max(per_device - 1, 0).bit_length())
 
 
-def batch_sharding(devices=None):
+def batch_sharding(devices: list[jax.Device] | None = None) -> jax.sharding.NamedSharding:
     """The sharding of a stacked batch: axis 0 split over `devices` (default: this
     process's, `jax.local_devices()`)."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -806,7 +806,7 @@ def batch_sharding(devices=None):
     return NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
 
 
-def placed(tree: PyTree, sharding) -> PyTree:
+def placed(tree: PyTree, sharding: jax.sharding.Sharding) -> PyTree:
     """Every array leaf of a stacked batch (problems or results) on `sharding`, weak types
     made strong. The vmapped programs are keyed by their inputs' shardings and weak types
     as well as their shapes: the search's glue hands back uncommitted (or weakly typed: a
