@@ -23,6 +23,7 @@ __all__ = [
     "Streak",
     "model_images",
     "shot_gain",
+    "plateau_variance",
     "streak",
     "Peaks",
     "dot_radius_px",
@@ -79,6 +80,28 @@ def shot_gain(problem: FitProblem, result: FitResult) -> tuple[float, float]:
     e = y - X @ coef
     spread = float(np.sum(omega * e**2)) / max(len(y) - 2, 1)
     return float(coef[1]), float(np.sqrt(A[1, 1] * max(spread, 1.0)))
+
+
+def plateau_variance(
+    problem: FitProblem, result: FitResult, top: float = 0.7
+) -> tuple[float, float, int]:
+    """The residuals on the dot's brightest pixels, where shot noise is largest: (their sum
+    of squares, the sum of their signal m − b, their count), over the weighted pixels of
+    each camera whose model signal is at least `top` of that camera's largest (as in
+    `shot_gain`). Shot noise of gain g predicts a mean square of σ² + g · (mean signal)
+    there; a model misfit (a wrong radius, a calibration error) leaves its residuals at the
+    dot's edge instead, and the plateau at σ². (0, 0, 0) where no pixel carries signal."""
+    sq, sig, n = 0.0, 0.0, 0
+    for c, m, keep in model_images(problem, result):
+        x = m - float(result.photometry[c, 0])
+        peak = float(np.max(x[keep]))
+        if peak <= 0.0:
+            continue  # a dark dot: its shot noise falls on the dot (`shot_gain`'s sign)
+        on = keep & (x >= top * peak)
+        sq += float(np.sum((np.asarray(problem.observed[c]) - m)[on] ** 2))
+        sig += float(np.sum(x[on]))
+        n += int(on.sum())
+    return sq, sig, n
 
 
 class Streak(NamedTuple):

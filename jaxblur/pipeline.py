@@ -21,7 +21,14 @@ from dataclasses import dataclass
 import jax
 import numpy as np
 
-from .diagnostics import dot_radius_px, light_peaks, shot_gain, streak, view_angles_deg
+from .diagnostics import (
+    dot_radius_px,
+    light_peaks,
+    plateau_variance,
+    shot_gain,
+    streak,
+    view_angles_deg,
+)
 from .fit import FitConfig
 from .io import Capture
 from .prepare import PreparedCapture, Shapes, prepare_capture
@@ -53,6 +60,9 @@ class Settings:
     auto_gain_z: float = 4.0
     # ... and adds more than this × σ² to the brightest dot pixels' variance.
     auto_gain_var: float = 0.2
+    # ... unless the residuals on the dots' plateaus, where shot noise is largest, are
+    # below this share of what that gain predicts there: a misfit at the edges, not noise.
+    auto_gain_plateau: float = 0.5
     # Refit with the PSF free in the search where the dots' median PSF variance exceeds this (px²).
     psf_search_var: float = 0.1
     # A kept fit whose residual RMS exceeds this multiple of the noise σ warns (misfit).
@@ -157,6 +167,28 @@ def _pooled_gain(prep: PreparedCapture, fitted: list[FittedTarget]) -> tuple[flo
     contrast = max(float(np.max(np.abs(np.asarray(f.result.photometry)[:, 1]))) for f in fitted)
     var = float(np.mean([float(f.result.noise_sigma) ** 2 for f in fitted]))
     return g, float(1.0 / np.sqrt(np.sum(w))), g * contrast / var
+
+
+def _plateau(prep: PreparedCapture, fitted: list[FittedTarget], gain: float) -> tuple[float, float]:
+    """The mean square of the residuals on the converged dots' plateaus
+    (`diagnostics.plateau_variance`) and the mean that shot noise of `gain` predicts there
+    (each dot's σ² plus gain × its mean signal); (inf, 0) where the plateaus have fewer
+    than `_PLATEAU_PIXELS` pixels (too few to tell) or the gain is not positive."""
+    sq, pred, n = 0.0, 0.0, 0
+    for p, f in zip(prep.problems, fitted, strict=True):
+        if not f.result.converged:
+            continue
+        s, sig, k = plateau_variance(p, f.result)
+        sq, n = sq + s, n + k
+        pred += k * float(f.result.noise_sigma) ** 2 + gain * sig
+    if n < _PLATEAU_PIXELS or gain <= 0.0:
+        return float("inf"), 0.0
+    return sq / n, pred / n
+
+
+# Pixels the plateau test needs: with 50, the mean square of Gaussian residuals has a
+# standard error of 20 % (√(2/50)): half the predicted mean is 2.5 standard errors below it.
+_PLATEAU_PIXELS = 50
 
 
 def _pooled_psf(fitted: list[FittedTarget]) -> float:
@@ -286,9 +318,10 @@ def fit_capture(
     one after another or, with `settings.batch`, all at once. `settings.gain` "auto" (the
     default): fit with the background's σ, estimate the shot-noise gain from the
     residuals (pooled over the dots) and, where it is significant and matters
-    (`Settings.auto_gain_z`, `auto_gain_var`), fit again with it (each dot's `seconds`
-    then count both fits); a number weights every pass with that gain. Where the dots
-    come out blurred by the optics (`Settings.psf_search_var`), the capture is fitted
+    (`Settings.auto_gain_z`, `auto_gain_var`) and reaches the dots' plateaus as shot noise
+    would (`auto_gain_plateau`: a misfit's residuals do not), fit again with it (each
+    dot's `seconds` then count both fits); a number weights every pass with that gain.
+    Where the dots come out blurred by the optics (`Settings.psf_search_var`), the capture is fitted
     again with the PSF free throughout and each dot keeps the fit with the lower AIC. Each
     dot's `quality` and `warnings` say whether to trust it: "failed" (not converged, or no
     finite bound), "suspect" (residuals above the noise, `misfit_rms`; an unexplained
@@ -319,7 +352,19 @@ def fit_capture(
     fitted = _fit_pass(prep, settings, on_dot)
     if auto and fitted:
         g, se, extra = _pooled_gain(prep, fitted)
-        if g > settings.auto_gain_z * se and extra > settings.auto_gain_var:
+        shows = g > settings.auto_gain_z * se and extra > settings.auto_gain_var
+        seen, expected = _plateau(prep, fitted, g) if shows else (0.0, 0.0)
+        if shows and seen < settings.auto_gain_plateau * expected:
+            # Residuals that grow at the dot's edge but not on its plateau are a misfit,
+            # not shot noise: weighting them away would hide it (docs/design/noise.md).
+            logger.info(
+                "the residuals' variance grows with the signal (gain %.4g) but not on the "
+                "dots' plateaus (%.3g against %.3g gray levels² for shot noise): no refit",
+                g,
+                seen,
+                expected,
+            )
+        elif shows:
             note = (
                 f"the residuals' variance grows with the signal: shot-noise gain {g:.4g} ± "
                 f"{se:.2g} gray levels per electron; fitting again with it"

@@ -577,11 +577,14 @@ def test_a_12_bit_camera_in_16_bit_files_is_masked_at_its_saturation(folder, tmp
 
 
 def test_a_wrong_radius_is_suspect_and_exits_1(folder, tmp_path, capsys, monkeypatch):
-    """capture.json says 6 mm for the 5 mm dots: the model cannot explain the crops, each
+    """capture.json says 5.5 mm for the 5 mm dots: the model cannot explain the crops, each
     dot is "suspect" with a misfit warning, results are still written, and the exit status
-    is 1 with a line naming the dots. The verdict reads the crops and the kept fit, however
-    the search found it: the streak-end start alone, without the rival and loop races that
-    a misfit sets off (more programs to compile at the crops' new size, 103 s against 77 s)."""
+    is 1 with a line naming the dots. The misfit's residuals grow with the signal, and the
+    auto gain would read them as shot noise (gain 1.6) and weight them away (one dot then
+    "good", 1.7 mm off against a bound of 0.2 mm); they do not reach the dots' plateaus as
+    shot noise would, so the gain is refused (`Settings.auto_gain_plateau`). The verdict
+    reads the crops and the kept fit, however the search found it: the streak-end start
+    alone, without the rival and loop races that a misfit sets off."""
     from jaxblur import search
 
     fast = functools.partial(search.SearchSettings, rival_misfit=np.inf, loop_misfit=np.inf)
@@ -589,7 +592,7 @@ def test_a_wrong_radius_is_suspect_and_exits_1(folder, tmp_path, capsys, monkeyp
     wrong = tmp_path / "wrong"
     shutil.copytree(folder, wrong)
     cj = json.loads((wrong / "capture.json").read_text())
-    cj["target"]["radius_mm"] = 6.0
+    cj["target"]["radius_mm"] = 5.5  # 6 mm would grow the Jacobian ring: a compilation
     (wrong / "capture.json").write_text(json.dumps(cj))
     out = tmp_path / "wrong.json"
     capsys.readouterr()
