@@ -90,13 +90,14 @@ def plateau_variance(
     each camera whose model signal is at least `top` of that camera's largest (as in
     `shot_gain`). Shot noise of gain g predicts a mean square of σ² + g · (mean signal)
     there; a model misfit (a wrong radius, a calibration error) leaves its residuals at the
-    dot's edge instead, and the plateau at σ². (0, 0, 0) where no pixel carries signal."""
+    dot's edge instead, and the plateau well below that. (0, 0, 0) where no pixel carries
+    signal."""
     sq, sig, n = 0.0, 0.0, 0
     for c, m, keep in model_images(problem, result):
         x = m - float(result.photometry[c, 0])
         peak = float(np.max(x[keep]))
         if peak <= 0.0:
-            continue  # a dark dot: its shot noise falls on the dot (`shot_gain`'s sign)
+            continue  # a dark dot: less light on the dot, so no bright plateau to test
         on = keep & (x >= top * peak)
         sq += float(np.sum((np.asarray(problem.observed[c]) - m)[on] ** 2))
         sig += float(np.sum(x[on]))
