@@ -31,6 +31,7 @@ from .diagnostics import (
 )
 from .fit import FitConfig
 from .io import Capture
+from .metrics import path_error
 from .prepare import PreparedCapture, Shapes, prepare_capture
 from .result import FittedTarget, model_name
 from .search import Plan, SearchSettings, as_batch, one_by_one, search_dots
@@ -63,6 +64,10 @@ class Settings:
     # ... unless the residuals on the dots' plateaus, where shot noise is largest, are
     # below this share of what that gain predicts there: a misfit at the edges, not noise.
     auto_gain_plateau: float = 0.5
+    # A dot whose path moves by more than this many bounds (crlb_mm) between its fit at
+    # the background's σ and its refit with the auto gain is suspect (gain_shift): its
+    # answer depends on how its residuals are weighted, so they are not noise alone.
+    gain_shift_bounds: float = 3.0
     # Refit with the PSF free in the search where the dots' median PSF variance exceeds this (px²).
     psf_search_var: float = 0.1
     # A kept fit whose residual RMS exceeds this multiple of the noise σ warns (misfit).
@@ -267,6 +272,16 @@ def _verdict(
             f"(AIC {rival.aic_gap:+.1f}): the data do not decide between the two paths, and "
             "the error can exceed the bound",
         )
+    shift = f.gain_shift_mm
+    if shift is not None and shift > settings.gain_shift_bounds * bound_mm:
+        warn(
+            "gain_shift",
+            f"weighted by the shot-noise gain {f.gain:.4g} read off the residuals, the path "
+            f"moved {shift:.3g} mm ({shift / bound_mm:.1f}× crlb_mm) from its fit at the "
+            "background's σ: the answer depends on how the residuals are weighted, so they "
+            "are not noise alone (a model that does not fit: a wrong radius, PSF or "
+            "calibration)",
+        )
     share = fit_of_streak.masked_share
     if share > 0.0:
         warn(
@@ -275,7 +290,8 @@ def _verdict(
             "range): they carry no information",
         )
     suspect = any(
-        w["code"] in ("misfit", "streak_misfit", "near_edge_on", "bound_exceeded") for w in out
+        w["code"] in ("misfit", "streak_misfit", "near_edge_on", "bound_exceeded", "gain_shift")
+        for w in out
     ) or (share > settings.masked_share)
     return ("failed" if failed else "suspect" if suspect else "good"), out
 
@@ -327,7 +343,8 @@ def fit_capture(
     finite bound), "suspect" (residuals above the noise, `misfit_rms`; an unexplained
     streak, `streak_chi2`; seen nearer edge-on than `edge_on_deg`; more than
     `masked_share` of the streak masked; a rival fit from other starts as good by AIC but
-    beyond `rival_bounds` × the bound, `rival_aic`) or "good". A fit that did not converge, or whose
+    beyond `rival_bounds` × the bound, `rival_aic`; a path that the auto gain's refit moved by
+    more than `gain_shift_bounds` × the bound) or "good". A fit that did not converge, or whose
     residuals exceed the noise, also warns.
     `on_dot(DotEvent)` hears of each dot as it finishes. `shapes`: fit at least this crop
     size and these sizes (`prepare.Shapes`; a sequence's frames share one compilation so).
@@ -371,12 +388,15 @@ def fit_capture(
             )
             logger.info(note)
             on_dot(DotEvent("refit", 0, len(fitted), note=note))
-            first = [f.seconds for f in fitted]
+            first = fitted
             prep = prep.rebuilt(gain=g)
-            fitted = _fit_pass(prep, settings, on_dot)
             fitted = [
-                dataclasses.replace(f, seconds=f.seconds + s)
-                for f, s in zip(fitted, first, strict=True)
+                dataclasses.replace(
+                    f,
+                    seconds=f.seconds + a.seconds,
+                    gain_shift_mm=float(path_error(np.asarray(f.result.D), np.asarray(a.result.D))),
+                )
+                for f, a in zip(_fit_pass(prep, settings, on_dot), first, strict=True)
             ]
     v = _pooled_psf(fitted) if settings.fit.psf != "none" else 0.0
     if v > settings.psf_search_var:
@@ -389,7 +409,9 @@ def fit_capture(
         again = _fit_pass(prep.rebuilt(psf_search=True), settings, on_dot)
         fitted = [
             dataclasses.replace(
-                b if b.result.aic < a.result.aic else a, seconds=a.seconds + b.seconds
+                b if b.result.aic < a.result.aic else a,
+                seconds=a.seconds + b.seconds,
+                gain_shift_mm=a.gain_shift_mm,  # the weighting's effect, as refitted
             )
             for a, b in zip(fitted, again, strict=True)
         ]

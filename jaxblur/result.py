@@ -74,6 +74,10 @@ class FittedTarget:
     warnings: list[dict] = dataclasses.field(default_factory=list)
     # The best fit from the other starts where the search made one (`search.Rival`).
     rival: Rival | None = None
+    # How far (mm, `metrics.path_error`) the path moved when the capture was fitted again
+    # with the auto gain (`pipeline.Settings.gain`), from its fit at the background's σ;
+    # None where it was not.
+    gain_shift_mm: float | None = None
 
 
 def model_name(config: FitConfig, result: FitResult) -> str:

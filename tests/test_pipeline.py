@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 import jaxblur
-from jaxblur import prepare, synth
+from jaxblur import pipeline, prepare, synth
 from jaxblur.detect import DetectionError
 from jaxblur.fit import FitConfig
 from jaxblur.io import load_capture, write_capture, write_result
@@ -265,8 +265,11 @@ def test_the_optics_blur_is_found_and_fitted(run, tmp_path):
     """The fixture's dots (a sharp lens) fit PSF variances near 0 px². The same scene
     seen through optics that blur it (a Gaussian of σ = 0.7 px: 0.49 px²): the fit finds
     both cameras' variances, its residuals are at the noise and its paths near the
-    truth; held sharp (`FitConfig(psf="none")`), the paths are far off. Measured: 0.50–0.53
-    px², errors 0.027 / 0.017 mm against 0.59 / 0.38 mm held sharp."""
+    truth; held sharp (`FitConfig(psf="none")`), the paths are far off and neither dot is
+    "good": the misfit reads as a shot-noise gain (0.020), and the refit with it moves one
+    path by 45× its bound ("gain_shift"; it had been "good", 2.4 mm off against a bound of
+    0.05 mm), the other leaves its streak unexplained. Measured: 0.50–0.53 px², errors
+    0.027 / 0.017 mm."""
     _, _, _, fitted, _, _ = run
     for f in fitted:
         assert np.all(np.abs(np.asarray(f.result.photometry)[:, 2]) < 0.05), f.result.photometry
@@ -288,6 +291,27 @@ def test_the_optics_blur_is_found_and_fitted(run, tmp_path):
         err = _nearest_error(np.asarray(f.result.D), _true_paths(truth))
         assert err <= 2.0 * float(f.result.crlb_mm), (err, float(f.result.crlb_mm))
         assert _nearest_error(np.asarray(g.result.D), _true_paths(truth)) > 4.0 * err
+        assert g.quality == "suspect", (g.quality, g.warnings)
+    assert any(w["code"] == "gain_shift" for g in sharp for w in g.warnings)
+
+
+def test_a_path_that_moves_with_the_noise_model_is_suspect(run):
+    """A dot whose path moved by more than `Settings.gain_shift_bounds` × its bound when
+    refitted with the auto gain is "suspect" ("gain_shift", naming the gain and the
+    shift); within it, or never refitted, it keeps its verdict."""
+    _, _, capture, fitted, _, _ = run
+    prep = prepare_capture(capture)
+    f, problem = fitted[0], prep.problems[0]
+    assert f.quality == "good" and f.gain_shift_mm is None
+    bound = float(f.result.crlb_mm)
+    for shift, quality in ((0.5 * bound, "good"), (10.0 * bound, "suspect")):
+        moved = dataclasses.replace(f, gain=0.02, gain_shift_mm=shift)
+        verdict, notes = pipeline._verdict(prep, moved, problem, Settings())
+        assert verdict == quality, notes
+        codes = [w["message"] for w in notes if w["code"] == "gain_shift"]
+        assert len(codes) == (quality == "suspect")
+        if codes:
+            assert "0.02" in codes[0] and "10.0× crlb_mm" in codes[0], codes
 
 
 def test_workers_must_be_positive():
