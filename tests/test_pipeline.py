@@ -308,10 +308,10 @@ def test_a_path_that_moves_with_the_noise_model_is_suspect(run):
         moved = dataclasses.replace(f, gain=0.02, gain_shift_mm=shift)
         verdict, notes = pipeline._verdict(prep, moved, problem, Settings())
         assert verdict == quality, notes
-        codes = [w["message"] for w in notes if w["code"] == "gain_shift"]
-        assert len(codes) == (quality == "suspect")
-        if codes:
-            assert "0.02" in codes[0] and "10.0× crlb_mm" in codes[0], codes
+        said = [w["message"] for w in notes if w["code"] == "gain_shift"]
+        assert len(said) == (quality == "suspect")
+        if said:
+            assert "0.02" in said[0] and "10.0× crlb_mm" in said[0], said
 
 
 def test_workers_must_be_positive():
