@@ -39,7 +39,6 @@ from .fit import (
     FitProblem,
     FitResult,
     Stopping,
-    batch_sharding,
     bound,
     bound_batch,
     degree_pins,
@@ -352,7 +351,7 @@ def fit_batch(
     that each program compiles once for a bucket."""
     b = jax.tree.leaves(problems)[0].shape[0]
     problems, pad = shard(problems, devices, size)
-    sharding = batch_sharding(devices)
+    sharding = jax.tree.leaves(problems)[0].sharding  # the batch's, as `shard` placed it
     best = None if best is None else placed(pad_batch(best, pad), sharding)
 
     def stage(p, cfg, stop):
