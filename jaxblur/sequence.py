@@ -691,6 +691,25 @@ def continuity_start(
     return np.broadcast_to(r, (len(times), 3)).copy(), P + v / exposure_s * dt
 
 
+# Verdicts on a dot's crops rather than on its path: a refit from another start on the same
+# crops does not test them again (`refit_dot` fits with the frame's gain only), so they stay.
+_CROP_WARNINGS = ("gain_shift",)
+
+
+def _carry_crop_warnings(old: dict, new: dict) -> dict:
+    """`new` (a refit's target entry) with the warnings of `_CROP_WARNINGS` that `old` (the
+    same dot's first fit) had, and "good" lowered to "suspect" where it had any."""
+    carried = [w for w in old.get("warnings", []) if w.get("code") in _CROP_WARNINGS]
+    have = {w.get("code") for w in new.get("warnings", [])}
+    carried = [w for w in carried if w["code"] not in have]
+    if not carried:
+        return new
+    out = dict(new, warnings=[*new.get("warnings", []), *carried])
+    if out.get("quality") == "good":
+        out["quality"] = "suspect"
+    return out
+
+
 def repair_sequence(
     seq: SequenceCapture,
     out_dir: str | Path,
@@ -753,7 +772,7 @@ def repair_sequence(
         kept = gain is not None and gain > aic_tie
         report.append({"frame": k, "id": tid, "aic_gain": gain, "kept": bool(kept)})
         if kept:
-            d = target_dict(new)
+            d = _carry_crop_warnings(old, target_dict(new))
             d["warnings"].append(
                 {
                     "code": "continuity_start",

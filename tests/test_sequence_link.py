@@ -15,7 +15,13 @@ import pytest
 
 from jaxblur.io import write_result
 from jaxblur.render import moment_times
-from jaxblur.sequence import LinkSettings, continuity_start, frame_path, link_sequence
+from jaxblur.sequence import (
+    LinkSettings,
+    _carry_crop_warnings,
+    continuity_start,
+    frame_path,
+    link_sequence,
+)
 
 RATE, EXPOSURE, N = 2000.0, 2.5e-4, 8
 FIRST, COUNT = 40, 12
@@ -292,3 +298,18 @@ def test_a_dot_whose_bound_is_far_above_its_tracks_is_a_refit_candidate(tmp_path
     assert [d["frame"] for d in summary["sd_outliers"]] == [FIRST + 2], summary["sd_outliers"]
     assert summary["sd_outliers"][0]["sd_ratio"] == pytest.approx(8.0)
     assert summary["discontinuous"] == []
+
+
+def test_a_continuity_refit_keeps_the_verdict_on_its_crops():
+    # `repair_sequence` refits with the frame's gain only: a dot whose path moved with the
+    # noise model (gain_shift) stays suspect whichever start its kept fit came from.
+    shifted = {"code": "gain_shift", "message": "moved"}
+    old = {"quality": "suspect", "warnings": [shifted, {"code": "misfit", "message": "x"}]}
+    new = {"quality": "good", "warnings": []}
+    kept = _carry_crop_warnings(old, new)
+    assert kept["quality"] == "suspect"
+    assert [w["code"] for w in kept["warnings"]] == ["gain_shift"]
+    assert new == {"quality": "good", "warnings": []}  # the refit's own entry is not changed
+    failed = _carry_crop_warnings(old, {"quality": "failed", "warnings": [shifted]})
+    assert failed["quality"] == "failed" and len(failed["warnings"]) == 1
+    assert _carry_crop_warnings({"quality": "good", "warnings": []}, new) == new
