@@ -8,17 +8,21 @@ the answer, and the verdict calls such a dot "suspect" (`gain_shift`,
 `Settings.gain_shift_bounds`). For each capture (`jaxblur.synth.synthesize`) this fits it
 both ways (`Settings(gain=0)` and the default) and prints, per dot, the shift between the
 two paths (`metrics.path_error`) in units of the refit's bound, each fit's error against
-truth.json and its verdict:
+truth.json and its verdict, and the gain test's figures at σ: the pooled gain read off
+the residuals and the share of the variance it predicts on the dots' plateaus (above the
+background's σ²) that the plateaus show (`Settings.auto_gain_plateau`: at least 0.5 for
+the refit to run):
 
 - shot noise of gain 0.01 / 0.02 / 0.05, seeds 0–2, one 10 px dot each;
 - the CLI tests' scene (seed 1, 6 px, 8 moments, 2 dots) through optics that blur it
-  (a Gaussian PSF of σ = 0.7 px), fitted with the PSF held sharp (`FitConfig(psf="none")`).
+  (a Gaussian PSF of σ = 0.7 px), fitted with the PSF held sharp (`FitConfig(psf="none")`);
+- the same scene, sharp, with capture.json's radius 5.5 mm for its 5 mm dots.
 
     python experiments/gain_shift.py [--out DIR]
 
 The last line is one JSON object: a list of {"capture", "dot", "gain", "shift_bounds",
 "bound_mm", "error_sigma_mm", "error_auto_mm", "quality_sigma", "quality_auto",
-"warnings_auto"}.
+"warnings_auto", "gain_read", "plateau_share"}.
 """
 
 from __future__ import annotations
@@ -35,7 +39,8 @@ import numpy as np
 from jaxblur.fit import FitConfig
 from jaxblur.io import load_capture
 from jaxblur.metrics import path_error
-from jaxblur.pipeline import Settings, fit_capture
+from jaxblur.pipeline import Settings, _plateau, _pooled_gain, fit_capture
+from jaxblur.prepare import prepare_capture
 from jaxblur.synth import synthesize
 
 
@@ -49,6 +54,12 @@ def captures(root: Path):
     folder = root / "psf0.7_held_sharp"
     synthesize(folder, seed=1, blur_px=6.0, moments=8, n_targets=2, psf_sigma_px=0.7)
     yield "PSF σ 0.7 px fitted sharp", folder, FitConfig(psf="none")
+    folder = root / "radius5.5"
+    synthesize(folder, seed=1, blur_px=6.0, moments=8, n_targets=2)
+    cj = json.loads((folder / "capture.json").read_text())
+    cj["target"]["radius_mm"] = 5.5
+    (folder / "capture.json").write_text(json.dumps(cj))
+    yield "radius 5.5 mm given for 5 mm", folder, FitConfig()
 
 
 def measure(name: str, folder: Path, config: FitConfig) -> list[dict]:
@@ -59,6 +70,11 @@ def measure(name: str, folder: Path, config: FitConfig) -> list[dict]:
         warnings.simplefilter("ignore")  # the verdicts below say what the warnings would
         at_sigma, _ = fit_capture(capture, Settings(fit=config, gain=0.0))
         auto, _ = fit_capture(capture, Settings(fit=config))
+    # The gain test of `fit_capture` on the fit at σ (the same problems as its first pass).
+    prep = prepare_capture(capture, config)
+    read, _, _ = _pooled_gain(prep, at_sigma)
+    seen, expected, floor = _plateau(prep, at_sigma, read)
+    share = (seen - floor) / (expected - floor) if expected > floor else float("nan")
     rows = []
     for k, (a, b) in enumerate(zip(at_sigma, auto, strict=True)):
         Da, Db = np.asarray(a.result.D), np.asarray(b.result.D)
@@ -75,6 +91,8 @@ def measure(name: str, folder: Path, config: FitConfig) -> list[dict]:
                 "quality_sigma": a.quality,
                 "quality_auto": b.quality,
                 "warnings_auto": [w["code"] for w in b.warnings],
+                "gain_read": read,
+                "plateau_share": share,
             }
         )
     return rows
@@ -88,16 +106,17 @@ def main(argv: list[str] | None = None) -> list[dict]:
         root = args.out or Path(tmp)
         rows = []
         print(
-            "| capture | dot | gain | shift / bound | bound (mm) | error at σ | error, auto "
-            "| verdict at σ → auto |"
+            "| capture | dot | gain read | plateau share | gain used | shift / bound | bound (mm) "
+            "| error at σ | error, auto | verdict at σ → auto |"
         )
-        print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+        print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
         for name, folder, config in captures(root):
             for r in measure(name, folder, config):
                 rows.append(r)
                 gain = "—" if r["gain"] is None else f"{r['gain']:.4f}"
                 print(
-                    f"| {name} | {r['dot']} | {gain} | {r['shift_bounds']:.2f} | "
+                    f"| {name} | {r['dot']} | {r['gain_read']:.4f} | {r['plateau_share']:.2f} "
+                    f"| {gain} | {r['shift_bounds']:.2f} | "
                     f"{r['bound_mm']:.4f} | {r['error_sigma_mm']:.4f} | {r['error_auto_mm']:.4f} | "
                     f"{r['quality_sigma']} → {r['quality_auto']} "
                     f"{' '.join(r['warnings_auto'])} |",

@@ -83,22 +83,26 @@ def shot_gain(problem: FitProblem, result: FitResult) -> tuple[float, float]:
 
 
 def plateau_variance(
-    problem: FitProblem, result: FitResult, top: float = 0.7
+    problem: FitProblem, result: FitResult, top: float = 0.7, inset_px: int = 2
 ) -> tuple[float, float, int]:
-    """The residuals on the dot's brightest pixels, where shot noise is largest: (their sum
-    of squares, the sum of their signal m − b, their count), over the weighted pixels of
-    each camera whose model signal is at least `top` of that camera's largest (as in
-    `shot_gain`). Shot noise of gain g predicts a mean square of σ² + g · (mean signal)
-    there; a model misfit (a wrong radius, a calibration error) leaves its residuals at the
-    dot's edge instead, and the plateau well below that. (0, 0, 0) where no pixel carries
-    signal."""
+    """The residuals on the dot's plateau, where shot noise is largest: (their sum of
+    squares, the sum of their signal m − b, their count), over the weighted pixels of each
+    camera whose model signal, and that of every pixel within `inset_px` of them, is at
+    least `top` of that camera's largest (as in `shot_gain`). Shot noise of gain g predicts
+    a mean square of σ² + g · (mean signal) there; a model misfit (a wrong radius, PSF or
+    calibration) leaves its residuals where the model image changes, at the dot's edge,
+    which the inset keeps out (a PSF of σ = 0.7 px reaches 2 px in by 0.2 % of its
+    edge step), and the plateau at σ². (0, 0, 0) where no pixel carries signal."""
     sq, sig, n = 0.0, 0.0, 0
+    side = 2 * int(inset_px) + 1
     for c, m, keep in model_images(problem, result):
         x = m - float(result.photometry[c, 0])
         peak = float(np.max(x[keep]))
         if peak <= 0.0:
             continue  # a dark dot: less light on the dot, so no bright plateau to test
-        on = keep & (x >= top * peak)
+        high = (x >= top * peak).astype(np.uint8)
+        inner = cv2.erode(high, np.ones((side, side), np.uint8), borderValue=0).astype(bool)
+        on = keep & inner
         sq += float(np.sum((np.asarray(problem.observed[c]) - m)[on] ** 2))
         sig += float(np.sum(x[on]))
         n += int(on.sum())

@@ -61,8 +61,9 @@ class Settings:
     auto_gain_z: float = 4.0
     # ... and adds more than this × σ² to the brightest dot pixels' variance.
     auto_gain_var: float = 0.2
-    # ... unless the residuals on the dots' plateaus, where shot noise is largest, are
-    # below this share of what that gain predicts there: a misfit at the edges, not noise.
+    # ... unless the residuals on the dots' plateaus, where shot noise is largest, show less
+    # than this share of the variance that gain adds there (above the background's σ²): a
+    # misfit at the edges, not noise.
     auto_gain_plateau: float = 0.5
     # A dot whose path moves by more than this many bounds (crlb_mm) between its fit at
     # the background's σ and its refit with the auto gain is suspect (gain_shift): its
@@ -174,21 +175,25 @@ def _pooled_gain(prep: PreparedCapture, fitted: list[FittedTarget]) -> tuple[flo
     return g, float(1.0 / np.sqrt(np.sum(w))), g * contrast / var
 
 
-def _plateau(prep: PreparedCapture, fitted: list[FittedTarget], gain: float) -> tuple[float, float]:
+def _plateau(
+    prep: PreparedCapture, fitted: list[FittedTarget], gain: float
+) -> tuple[float, float, float]:
     """The mean square of the residuals on the converged dots' plateaus
-    (`diagnostics.plateau_variance`) and the mean that shot noise of `gain` predicts there
-    (each dot's σ² plus gain × its mean signal); (inf, 0) where the plateaus have fewer
-    than `_PLATEAU_PIXELS` pixels (too few to tell) or the gain is not positive."""
-    sq, pred, n = 0.0, 0.0, 0
+    (`diagnostics.plateau_variance`), the mean that shot noise of `gain` predicts there
+    (each dot's σ² plus gain × its mean signal) and the mean without it (σ² alone);
+    (inf, 0, 0) where the plateaus have fewer than `_PLATEAU_PIXELS` pixels (too few to
+    tell) or the gain is not positive."""
+    sq, pred, floor, n = 0.0, 0.0, 0.0, 0
     for p, f in zip(prep.problems, fitted, strict=True):
         if not f.result.converged:
             continue
         s, sig, k = plateau_variance(p, f.result)
         sq, n = sq + s, n + k
+        floor += k * float(f.result.noise_sigma) ** 2
         pred += k * float(f.result.noise_sigma) ** 2 + gain * sig
     if n < _PLATEAU_PIXELS or gain <= 0.0:
-        return float("inf"), 0.0
-    return sq / n, pred / n
+        return float("inf"), 0.0, 0.0
+    return sq / n, pred / n, floor / n
 
 
 # Pixels the plateau test needs: with 50, the mean square of Gaussian residuals has a
@@ -370,16 +375,18 @@ def fit_capture(
     if auto and fitted:
         g, se, extra = _pooled_gain(prep, fitted)
         shows = g > settings.auto_gain_z * se and extra > settings.auto_gain_var
-        seen, expected = _plateau(prep, fitted, g) if shows else (0.0, 0.0)
-        if shows and seen < settings.auto_gain_plateau * expected:
+        seen, expected, floor = _plateau(prep, fitted, g) if shows else (0.0, 0.0, 0.0)
+        if shows and seen - floor < settings.auto_gain_plateau * (expected - floor):
             # Residuals that grow at the dot's edge but not on its plateau are a misfit,
             # not shot noise: weighting them away would hide it (docs/design/noise.md).
             logger.info(
                 "the residuals' variance grows with the signal (gain %.4g) but not on the "
-                "dots' plateaus (%.3g against %.3g gray levels² for shot noise): no refit",
+                "dots' plateaus (%.3g gray levels² against %.3g for shot noise and %.3g for "
+                "the background's σ): no refit",
                 g,
                 seen,
                 expected,
+                floor,
             )
         elif shows:
             note = (

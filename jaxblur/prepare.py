@@ -32,6 +32,7 @@ from .render.rays import project_points
 __all__ = [
     "Box",
     "ProblemSizes",
+    "crop_size",
     "PreparedCapture",
     "estimate_noise",
     "moment_step_px",
@@ -51,6 +52,13 @@ PATCH_MARGIN_PX = 6.0
 # canonical dots need 40 or 44 px from capture to capture. Pixels beyond the dot's image
 # add zeros: the same fit to the bit, in the same time (docs/results.md).
 PATCH_MULTIPLE = 16
+# Crops whose sides differ by at most this ratio are fitted square: the crop keys the fit's
+# compilation, and a streak's direction turns its crop from 64 × 48 in one capture to
+# 48 × 64 in the next. Square costs up to this ratio in pixels (docs/results.md).
+SQUARE_CROP_RATIO = 1.5
+# At least this many exposure sub-samples a moment: short streaks need 1 or 2 from capture to
+# capture (`render.substeps_for`), each a compilation of its own; 2 serves both.
+MIN_SUBSTEPS = 2
 
 
 @dataclass(frozen=True)
@@ -103,9 +111,10 @@ def problem_sizes(
     config: FitConfig = FitConfig(),
 ) -> ProblemSizes:
     """The sizes that serve every one of `paths` (the dots' starts) in both cameras: enough
-    sub-samples that each moves ≤ 0.5 px between them (unless `config.substeps` says), a
-    patch and a ring that hold each dot's image."""
-    substeps = config.substeps or substeps_for(max(moment_step_px(rig, D) for D in paths))
+    sub-samples that each moves ≤ 0.5 px between them, and at least `MIN_SUBSTEPS` (unless
+    `config.substeps` says), a patch and a ring that hold each dot's image."""
+    step = max(moment_step_px(rig, D) for D in paths)
+    substeps = config.substeps or max(MIN_SUBSTEPS, substeps_for(step))
     patch = max(
         patch_for(cam, target, D, margin_px=PATCH_MARGIN_PX, multiple=PATCH_MULTIPLE)
         for D in paths
@@ -341,6 +350,16 @@ def _round_up(x: float, m: int = 16) -> int:
     return int(m * np.ceil(x / m))
 
 
+def crop_size(widths: Sequence[int], heights: Sequence[int]) -> tuple[int, int]:
+    """The common crop (w, h) of crops of these sizes: each side the largest, rounded up to
+    16 px, and square where the sides differ by at most `SQUARE_CROP_RATIO` (one
+    compilation whichever way the streaks run)."""
+    w, h = _round_up(max(widths)), _round_up(max(heights))
+    if max(w, h) <= SQUARE_CROP_RATIO * min(w, h):
+        w = h = max(w, h)
+    return w, h
+
+
 @dataclass
 class PreparedCapture:
     """A capture's dots ready to fit: detections, crop boxes and `FitProblem`s.
@@ -481,8 +500,10 @@ def prepare_capture(
     if not usable:
         return prep
     # One crop size and one set of static sizes for all dots: one compilation per capture.
-    w = _round_up(max(max(t.crop_left.width, t.crop_right.width) for t in usable))
-    h = _round_up(max(max(t.crop_left.height, t.crop_right.height) for t in usable))
+    w, h = crop_size(
+        [c.width for t in usable for c in (t.crop_left, t.crop_right)],
+        [c.height for t in usable for c in (t.crop_left, t.crop_right)],
+    )
     target = DotTarget(capture.radius_mm, capture.polarity)
     own = Shapes((w, h), problem_sizes(capture.rig, target, [D0 for _r0, D0 in inits], config))
     used = own.union(shapes)

@@ -266,9 +266,10 @@ def test_the_optics_blur_is_found_and_fitted(run, tmp_path):
     seen through optics that blur it (a Gaussian of σ = 0.7 px: 0.49 px²): the fit finds
     both cameras' variances, its residuals are at the noise and its paths near the
     truth; held sharp (`FitConfig(psf="none")`), the paths are far off and neither dot is
-    "good": the misfit reads as a shot-noise gain (0.020), and the refit with it moves one
-    path by 45× its bound ("gain_shift"; it had been "good", 2.4 mm off against a bound of
-    0.05 mm), the other leaves its streak unexplained. Measured: 0.50–0.53 px², errors
+    "good": the misfit reads as a shot-noise gain (0.020), but it leaves the dots' plateaus
+    at the background's noise (0.15 of the variance that gain adds there), so the gain is
+    not used (weighted by it, one dot once came out "good", 0.75 mm off against a bound of
+    0.04 mm) and both leave their streaks unexplained. Measured: 0.50–0.53 px², errors
     0.027 / 0.017 mm."""
     _, _, _, fitted, _, _ = run
     for f in fitted:
@@ -292,7 +293,7 @@ def test_the_optics_blur_is_found_and_fitted(run, tmp_path):
         assert err <= 2.0 * float(f.result.crlb_mm), (err, float(f.result.crlb_mm))
         assert _nearest_error(np.asarray(g.result.D), _true_paths(truth)) > 4.0 * err
         assert g.quality == "suspect", (g.quality, g.warnings)
-    assert any(w["code"] == "gain_shift" for g in sharp for w in g.warnings)
+        assert g.gain is None  # fitted at the background's σ alone
 
 
 def test_a_path_that_moves_with_the_noise_model_is_suspect(run):
@@ -330,6 +331,27 @@ def test_starts_in_threads_fit_as_one_after_another(run):
     (two,) = fit_dots(prep, [0], run_fits, SearchSettings(workers=2))
     for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(two), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_crops_of_either_direction_share_one_size():
+    """A capture's common crop is square where its sides differ by at most
+    `SQUARE_CROP_RATIO`, so that a streak running the other way (64 × 48 against 48 × 64,
+    10 px dots of two seeds) compiles nothing new; a long streak keeps its shape."""
+    assert prepare.crop_size([49], [44]) == prepare.crop_size([44], [52]) == (64, 64)
+    assert prepare.crop_size([42, 41], [44, 42]) == (48, 48)
+    assert prepare.crop_size([200], [40]) == (208, 48)
+
+
+def test_a_still_dot_gets_the_sub_samples_of_a_short_streak(run):
+    """`problem_sizes` gives at least `MIN_SUBSTEPS` sub-samples a moment (a dot that does
+    not move needs 1, a 3 px streak 1 or 2: one compilation serves both), unless the
+    configuration names a count."""
+    _, _, capture, fitted, _, _ = run
+    still = np.repeat(np.asarray(fitted[0].result.D)[:1], MOMENTS, axis=0)
+    target = DotTarget(capture.radius_mm, capture.polarity)
+    assert prepare.problem_sizes(capture.rig, target, [still]).substeps == prepare.MIN_SUBSTEPS
+    one = prepare.problem_sizes(capture.rig, target, [still], FitConfig(substeps=1))
+    assert one.substeps == 1
 
 
 def test_every_start_shares_one_compiled_fit(run):
