@@ -268,7 +268,7 @@ def test_the_optics_blur_is_found_and_fitted(run, tmp_path):
     truth; held sharp (`FitConfig(psf="none")`), the paths are far off and neither dot is
     "good": the misfit reads as a shot-noise gain (0.020), but it leaves the dots' plateaus
     at the background's noise (0.15 of the variance that gain adds there), so the gain is
-    not used (weighted by it, one dot once came out "good", 0.75 mm off against a bound of
+    not used (weighted by it, one dot would come out "good", 0.75 mm off against a bound of
     0.04 mm) and both leave their streaks unexplained. Measured: 0.50–0.53 px², errors
     0.027 / 0.017 mm."""
     _, _, _, fitted, _, _ = run
