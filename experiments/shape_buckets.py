@@ -5,9 +5,11 @@ makes a crop square unless one side exceeds `prepare.SQUARE_CROP_RATIO` × the o
 gives each moment at least `prepare.MIN_SUBSTEPS` sub-samples, so that captures whose
 streaks run another way, or are a little shorter, reuse one compiled fit. This fits Table
 1's captures (`jaxblur.synth.synthesize`, one dot, 16 moments) both ways, each timed on its
-second `fit_capture` (after compilation), against truth.json:
+fastest of two `fit_capture`s after compilation (the two ways alternating: the same fit
+timed twice in a row differs by up to 20 % here), against truth.json:
 
-- "own": each side rounded up to 16 px alone, the sub-samples `render.substeps_for` needs;
+- "own": each side rounded up to 16 px alone, the sub-samples `render.substeps_for` needs
+  (`prepare.SQUARE_CROP_RATIO` 0 and `prepare.MIN_SUBSTEPS` 1);
 - "shared": the default.
 
     python experiments/shape_buckets.py [--blur 3 10 30] [--seeds 4]
@@ -19,7 +21,7 @@ The last line is one JSON object: per-capture rows and the median and mean time 
 from __future__ import annotations
 
 import argparse
-import dataclasses
+import contextlib
 import json
 import statistics
 import sys
@@ -30,24 +32,34 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxblur.fit import FitConfig
+from jaxblur import prepare
 from jaxblur.io import load_capture
 from jaxblur.metrics import path_error
 from jaxblur.pipeline import Settings, fit_capture
-from jaxblur.prepare import Shapes, _round_up, moment_step_px, prepare_capture
-from jaxblur.render import substeps_for
+from jaxblur.prepare import prepare_capture
 from jaxblur.synth import synthesize
 
 
-def own_shapes(capture) -> Shapes:
-    """The shapes of the capture alone: each crop side rounded up alone, and the sub-steps
-    its starts need."""
-    prep = prepare_capture(capture, FitConfig(), build=False)
-    crops = [c for t in prep.targets for c in (t.crop_left, t.crop_right)]
-    w = _round_up(max(c.width for c in crops))
-    h = _round_up(max(c.height for c in crops))
-    step = max(moment_step_px(capture.rig, D) for _r, D in prep.inits)
-    return Shapes((w, h), dataclasses.replace(prep.sizes, substeps=substeps_for(step)))
+@contextlib.contextmanager
+def own_shapes():
+    """Each capture's own shapes: no square crops, no sub-sample floor."""
+    saved = prepare.SQUARE_CROP_RATIO, prepare.MIN_SUBSTEPS
+    prepare.SQUARE_CROP_RATIO, prepare.MIN_SUBSTEPS = 0.0, 1
+    try:
+        yield
+    finally:
+        prepare.SQUARE_CROP_RATIO, prepare.MIN_SUBSTEPS = saved
+
+
+def fit(capture, name: str):
+    """(seconds, the fitted dot, its shapes) of one `fit_capture` the `name` way."""
+    with own_shapes() if name == "own" else contextlib.nullcontext():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            t0 = time.perf_counter()
+            (f,), _ = fit_capture(capture, Settings())
+            dt = time.perf_counter() - t0
+        return dt, f, prepare_capture(capture, build=False).shapes
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -68,17 +80,15 @@ def main(argv: list[str] | None = None) -> dict:
                 capture = load_capture(folder)
                 T = np.array([m["D_mm"] for m in truth["targets"][0]["moments"]])
                 row = {"blur": blur, "seed": seed}
-                for name, shapes in (("own", own_shapes(capture)), ("shared", None)):
-                    with warnings.catch_warnings():
-                        warnings.simplefilter("ignore")
-                        fit_capture(capture, Settings(), shapes=shapes)  # compiles
-                        t0 = time.perf_counter()
-                        (f,), _ = fit_capture(capture, Settings(), shapes=shapes)
-                    used = shapes or prepare_capture(capture, build=False).shapes
+                order = ("own", "shared", "own", "shared", "own", "shared")
+                runs = [(name, fit(capture, name)) for name in order]  # the first two compile
+                for name in ("own", "shared"):
+                    times = [r[0] for n, r in runs[2:] if n == name]
+                    _, f, used = next(r for n, r in runs if n == name)
                     row[name] = {
                         "crop": list(used.crop),
                         "substeps": used.sizes.substeps,
-                        "s": time.perf_counter() - t0,
+                        "s": min(times),
                         "error_mm": float(path_error(np.asarray(f.result.D), T)),
                         "crlb_mm": float(f.result.crlb_mm),
                         "quality": f.quality,
