@@ -114,7 +114,8 @@ class FitConfig(eqx.Module):
     smoothness_mm: for path="free", the scale (mm) of the prior on the second
         difference of D between moments (residual Δ²D / smoothness_mm).
     substeps: sub-samples per moment for the exposure integration; None picks it from
-        the initial path's blur (≤ 0.5 px between samples, see `render.substeps_for`).
+        the initial path's blur (≤ 0.5 px between samples, see `render.substeps_for`, and
+        at least `prepare.MIN_SUBSTEPS`).
     solver: "optimistix" (default) or "jaxopt".
     jacobian: "block" (default): the renderer's block-structured custom_jvp and windowed
         evaluation; "generic": plain AD of the whole image (for benchmarks).
