@@ -183,17 +183,16 @@ def _plateau(
     (each dot's σ² plus gain × its mean signal) and the mean without it (σ² alone);
     (inf, 0, 0) where the plateaus have fewer than `_PLATEAU_PIXELS` pixels (too few to
     tell) or the gain is not positive."""
-    sq, pred, floor, n = 0.0, 0.0, 0.0, 0
+    sq, signal, floor, n = 0.0, 0.0, 0.0, 0
     for p, f in zip(prep.problems, fitted, strict=True):
         if not f.result.converged:
             continue
         s, sig, k = plateau_variance(p, f.result)
-        sq, n = sq + s, n + k
+        sq, signal, n = sq + s, signal + sig, n + k
         floor += k * float(f.result.noise_sigma) ** 2
-        pred += k * float(f.result.noise_sigma) ** 2 + gain * sig
     if n < _PLATEAU_PIXELS or gain <= 0.0:
         return float("inf"), 0.0, 0.0
-    return sq / n, pred / n, floor / n
+    return sq / n, (floor + gain * signal) / n, floor / n
 
 
 # Pixels the plateau test needs: with 50, the mean square of Gaussian residuals has a
