@@ -51,15 +51,18 @@ def own_shapes():
         prepare.SQUARE_CROP_RATIO, prepare.MIN_SUBSTEPS = saved
 
 
+def way(name: str):
+    """The context that fits the `name` way ("own" or "shared")."""
+    return own_shapes() if name == "own" else contextlib.nullcontext()
+
+
 def fit(capture, name: str):
-    """(seconds, the fitted dot, its shapes) of one `fit_capture` the `name` way."""
-    with own_shapes() if name == "own" else contextlib.nullcontext():
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            t0 = time.perf_counter()
-            (f,), _ = fit_capture(capture, Settings())
-            dt = time.perf_counter() - t0
-        return dt, f, prepare_capture(capture, build=False).shapes
+    """(seconds, the fitted dot) of one `fit_capture` the `name` way."""
+    with way(name), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t0 = time.perf_counter()
+        (f,), _ = fit_capture(capture, Settings())
+        return time.perf_counter() - t0, f
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -84,7 +87,9 @@ def main(argv: list[str] | None = None) -> dict:
                 runs = [(name, fit(capture, name)) for name in order]  # the first two compile
                 for name in ("own", "shared"):
                     times = [r[0] for n, r in runs[2:] if n == name]
-                    _, f, used = next(r for n, r in runs if n == name)
+                    _, f = next(r for n, r in runs if n == name)
+                    with way(name):
+                        used = prepare_capture(capture, build=False).shapes
                     row[name] = {
                         "crop": list(used.crop),
                         "substeps": used.sizes.substeps,
