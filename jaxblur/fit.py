@@ -20,7 +20,8 @@ is the image's dense Jacobian with respect to the parameters, assembled from the
 renderer's block-structured `custom_jvp` (one closed-form pose Jacobian per sub-sample
 instead of one render per parameter).
 
-Uncertainty: the Fisher information F = JᵀJ of the whitened residuals at the solution; its
+Uncertainty: the Fisher information F = JᵀJ of the whitened residuals at the solution (J
+the Jacobian LM linearised at its last accepted point: every stage bounds its own fit); its
 inverse is the Cramér–Rao bound on the parameters, propagated (exactly for the linear path
 models, to first order for the arc) to per-moment covariances of D_i. `FitResult.crlb_mm`
 is the mean path error that bound predicts (E‖e_i‖ for e ~ N(0, Σ), averaged over moments,
@@ -70,7 +71,6 @@ __all__ = [
     "fit_stage",
     "fit_stage_batch",
     "bound",
-    "bound_batch",
     "coverage",
     "stack_problems",
     "pad_batch",
@@ -243,6 +243,9 @@ class FitResult(eqx.Module):
     chi2: Float[Array, ""]
     degree: Int[Array, ""]  # the polynomial's degree; −1 for the arc
     aic: Float[Array, ""]
+    # The χ² that freeing both PSF variances would gain from this fit (`psf_score`), from
+    # the same Jacobian as the bound.
+    psf_gain: Float[Array, ""]
 
 
 # ----------------------------------------------------------------------------- residuals
@@ -490,9 +493,12 @@ def _solve_z(problem: FitProblem, config: FitConfig, stop: Stopping):
         )
         steps = sol.stats["num_steps"]
         ok = (sol.result == optx.RESULTS.successful) & (steps < stop.step_limit)
-        # The residuals at the solution are the solver's own at its last accepted point
-        # (LM accepts its first step, and `max_steps` ≥ 1): no render of both crops again.
-        return sol.value, steps, ok, sol.state.inner.f_info.residual
+        # The residuals at the solution and their Jacobian are the solver's own at its last
+        # accepted point (LM accepts its first step, and `max_steps` ≥ 1): no render of
+        # both crops again, and the bound needs no program of its own (its Jacobian pass
+        # through the renderer compiled as long as the stage did).
+        f_info = sol.state.inner.f_info
+        return sol.value, steps, ok, f_info.residual, f_info.jac.as_matrix()
     with warnings.catch_warnings():
         # jaxopt ≥ 0.8.5 warns on import that it is unmaintained; it is a deliberate,
         # optional comparison solver here, and the warning would fail every run under
@@ -514,7 +520,8 @@ def _solve_z(problem: FitProblem, config: FitConfig, stop: Stopping):
         jit=True,
     )
     z, state = lm.run(z0, problem)
-    return z, state.iter_num, state.iter_num < config.max_steps, residuals(z, problem)
+    J, res = jax.jacfwd(_with_value, has_aux=True)(z, problem)
+    return z, state.iter_num, state.iter_num < config.max_steps, res, J
 
 
 def _pinv_psd(F):
@@ -540,13 +547,15 @@ def psf_score(J, res, z):
     return g @ (_pinv_psd(J.T @ J) @ g)
 
 
-def _uncertainty(z, problem: FitProblem, key):
-    def with_value(zz):
-        res = residuals(zz, problem)
-        return res, res
+def _with_value(z, problem: FitProblem):
+    # The residuals as the aux output too: the primal pass of their Jacobian's.
+    res = residuals(z, problem)
+    return res, res
 
-    # The residuals come along as the aux output: the primal pass of the Jacobian's.
-    J, res = jax.jacfwd(with_value, has_aux=True)(z)
+
+def _uncertainty(J, res, z, problem: FitProblem, key):
+    """The bound at z from the whitened residuals `res` there and their Jacobian J:
+    (D_cov, D_sd, V_sd, crlb_mm, psf_gain)."""
     cov_z = _pinv_psd(J.T @ J)  # the inverse Fisher information of the whitened residuals
 
     def positions(zz):
@@ -587,8 +596,9 @@ def _image_fit(res, problem: FitProblem):
 
 
 def _fit_one(problem: FitProblem, config: FitConfig, stop: Stopping) -> FitResult:
-    """LM on one problem; the uncertainty fields are NaN until `bound` fills them."""
-    z, steps, ok, res = _solve_z(problem, config, stop)
+    """LM on one problem, and the bound at its solution (from the solver's last Jacobian)."""
+    z, steps, ok, res, J = _solve_z(problem, config, stop)
+    D_cov, D_sd, V_sd, crlb, gain = _uncertainty(J, res, z, problem, jax.random.PRNGKey(0))
     cD, cr, ph = unpack(z, problem)
     r, D = problem.path.poses(cD, cr)
     r_sub, D_sub = problem.path.sub_poses(cD, cr)
@@ -596,18 +606,16 @@ def _fit_one(problem: FitProblem, config: FitConfig, stop: Stopping) -> FitResul
     free_orders = jnp.sum(problem.pin[: 3 * K : 3] == 0)
     degree = jnp.where(problem.path.arc, -1, free_orders - 1)
     chi2, rms = _image_fit(res, problem)
-    n = problem.path.moments
-    nan = jnp.full((), jnp.nan, z.dtype)
     return FitResult(
         r=r,
         D=D,
         r_sub=r_sub,
         D_sub=D_sub,
-        D_cov=jnp.full((n, 3, 3), nan),
-        D_sd=jnp.full((n, 3), nan),
+        D_cov=D_cov,
+        D_sd=D_sd,
         V=problem.path.velocities(cD, cr),
-        V_sd=jnp.full((n, 3), nan),
-        crlb_mm=nan,
+        V_sd=V_sd,
+        crlb_mm=crlb,
         photometry=ph,
         residual_rms=rms,
         noise_sigma=jnp.mean(problem.sigma),
@@ -620,6 +628,7 @@ def _fit_one(problem: FitProblem, config: FitConfig, stop: Stopping) -> FitResul
         degree=jnp.asarray(degree),
         # Akaike's criterion over the free parameters (pinned ones are not free).
         aic=chi2 + 2.0 * jnp.sum(problem.pin == 0),
+        psf_gain=gain,
     )
 
 
@@ -636,23 +645,27 @@ def without_offsets(problem: FitProblem) -> FitProblem:
 
 
 def _bound(problem: FitProblem, result: FitResult) -> tuple[FitResult, Array]:
-    D_cov, D_sd, V_sd, crlb, gain = _uncertainty(result.params, problem, jax.random.PRNGKey(0))
-    return dataclasses.replace(result, D_cov=D_cov, D_sd=D_sd, V_sd=V_sd, crlb_mm=crlb), gain
+    z = result.params
+    J, res = jax.jacfwd(_with_value, has_aux=True)(z, problem)
+    D_cov, D_sd, V_sd, crlb, gain = _uncertainty(J, res, z, problem, jax.random.PRNGKey(0))
+    bounded = dataclasses.replace(
+        result, D_cov=D_cov, D_sd=D_sd, V_sd=V_sd, crlb_mm=crlb, psf_gain=gain
+    )
+    return bounded, gain
 
 
 _stage_jit = persistent_jit(_fit_one)
 _stage_batch_jit = eqx.filter_jit(jax.vmap(_fit_one, in_axes=(0, None, None)))
-# The uncertainty is a separate compilation, run once on the fit that is kept: a
-# Jacobian, two eigendecompositions and a Monte Carlo, which the staged fits would
-# otherwise pay at every stage.
+# The bound of a given result on a given problem, a program of its own (its Jacobian
+# pass through the renderer): the stages bound their fits themselves.
 _bound_jit = persistent_jit(_bound)
-_bound_batch_jit = eqx.filter_jit(jax.vmap(_bound))
 _coverage_jit = persistent_jit(mean_coverage)
 
 
 def fit_stage(problem: FitProblem, config: FitConfig, stop: Stopping) -> FitResult:
-    """One LM stage from the problem's start, stopped by `stop` (and LM's own test); the
-    result's uncertainty fields are NaN until `bound` fills them. Jitted."""
+    """One LM stage from the problem's start, stopped by `stop` (and LM's own test), with
+    the bound at its solution (the Fisher information from the Jacobian LM linearised
+    there; `bound`'s figures to the bit). Jitted."""
     return _stage_jit(problem, config, stop)
 
 
@@ -662,15 +675,11 @@ def fit_stage_batch(problems: FitProblem, config: FitConfig, stop: Stopping) -> 
 
 
 def bound(problem: FitProblem, result: FitResult) -> tuple[FitResult, Array]:
-    """`result` with its Fisher covariance and Cramér–Rao prediction, for the problem (path
-    model and pins) it was fitted on; and, from the same Jacobian, the χ² that freeing
-    the PSF would gain (`psf_score`). Jitted."""
+    """`result` with its Fisher covariance and Cramér–Rao prediction on `problem` (its
+    path model, pins and weights: e.g. the same fit under another noise model); and, from
+    the same Jacobian, the χ² that freeing the PSF would gain (`psf_score`, also
+    `FitResult.psf_gain`). A stage's own result carries these already. Jitted."""
     return _bound_jit(problem, result)
-
-
-def bound_batch(problems: FitProblem, results: FitResult) -> tuple[FitResult, Array]:
-    """`bound` vmapped over a stacked batch."""
-    return _bound_batch_jit(problems, results)
 
 
 def coverage(

@@ -4,8 +4,8 @@ A dot's fit is a sequence of LM stages (`jaxblur.fit.fit_stage`) chosen here:
 
 - `solve` / `fit_batch` — the staged fit of one problem (or a stacked batch): the
   candidate polynomial degrees in turn, each warm-started from the last, while the AIC
-  falls; then the elliptic arc from the best polynomial; the kept model's bound and, where
-  that bound predicts a gain, its PSF stage.
+  falls; then the elliptic arc from the best polynomial; where the kept model's bound
+  predicts a gain, its PSF stage.
 - `fit_dots` — a dot from several starts: each view's monocular fit put at constant depth,
   the streak-end start and its constant-depth variant (`SearchSettings.starts`), raced at
   the lowest degree; the winner goes on through the higher degrees and the arc; a fit
@@ -39,8 +39,6 @@ from .fit import (
     FitProblem,
     FitResult,
     Stopping,
-    bound,
-    bound_batch,
     degree_pins,
     fit_stage,
     fit_stage_batch,
@@ -155,8 +153,9 @@ class Plan:
     stage's fit again (the degrees are pins, the arc a flag of the path model, `PathModel`).
 
     degrees: the candidate degrees (None: `FitConfig.degrees`). arc: fit the arc after
-    them (None: `FitConfig.arc`). uncertainty: the kept fit's bound and PSF stage (False:
-    D_cov, D_sd and crlb_mm are NaN; for fits that only start or compare others).
+    them (None: `FitConfig.arc`). psf_stage: the kept fit's PSF stage (`FitConfig.psf`;
+    False for fits that only start or compare others). Every stage's fit carries the bound
+    at its own solution (`fit.fit_stage`).
     max_steps: each stage's step cap below `FitConfig.max_steps` (a capped fit is not
     converged; optimistix only). stall_chi2: each stage's χ² stall (None:
     `FitConfig.stall_chi2`; optimistix only).
@@ -164,7 +163,7 @@ class Plan:
 
     degrees: tuple[int, ...] | None = None
     arc: bool | None = None
-    uncertainty: bool = True
+    psf_stage: bool = True
     max_steps: int | None = None
     stall_chi2: float | None = None
 
@@ -194,17 +193,15 @@ def _psf_stage(stage, stop, problem: FitProblem, result: FitResult, config, alwa
     return dataclasses.replace(problem, pin=pin), select(keep, res, result), res.steps
 
 
-def _finish(stage, bounds, stop, problem, result, config, search, psf: bool, always: bool):
-    """The kept fit's bound and, with `psf`, its PSF stage (`_psf_stage`), `always` or
-    where the bound predicts a gain (`SearchSettings.psf_gain`), then that fit's own bound
-    (batched or not). Returns (the kept fit, the PSF stage's steps)."""
-    held, gain = bounds(problem, result)
-    tried = jnp.full(gain.shape, always) | (gain > search.psf_gain)
+def _finish(stage, stop, problem, result, config, search, psf: bool, always: bool):
+    """With `psf`, the kept fit's PSF stage (`_psf_stage`), `always` or where its bound
+    predicts a gain (`FitResult.psf_gain` over `SearchSettings.psf_gain`; every stage
+    bounds its own fit, batched or not). Returns (the kept fit, the PSF stage's steps)."""
+    tried = jnp.full(result.psf_gain.shape, always) | (result.psf_gain > search.psf_gain)
     if not (psf and bool(jnp.any(tried))):
-        return held, 0
-    freed_problem, freed, steps = _psf_stage(stage, stop, problem, result, config, always)
-    freed, _ = bounds(freed_problem, freed)
-    return select(tried, freed, held), jnp.where(tried, steps, 0)
+        return result, 0
+    _, freed, steps = _psf_stage(stage, stop, problem, result, config, always)
+    return select(tried, freed, result), jnp.where(tried, steps, 0)
 
 
 def _as_arc(problem: FitProblem, result: FitResult) -> FitProblem:
@@ -227,7 +224,6 @@ def _as_arc(problem: FitProblem, result: FitResult) -> FitProblem:
 
 def _staged(
     stage,
-    bounds,
     problem: FitProblem,
     config: FitConfig,
     plan: Plan,
@@ -238,30 +234,28 @@ def _staged(
     first degree whose AIC is no better than the best so far; then the arc from the best;
     keep the smallest AIC.
 
-    `stage` solves one stage (`fit_stage`, or its batch), `bounds` adds the uncertainty
-    to a result (`bound`, or its batch), for the kept fit only (`plan.uncertainty`); the
+    `stage` solves one stage (`fit_stage`, or its batch), each fit with its own bound;
+    the PSF stage is for the kept fit only (`plan.psf_stage`). The
     selection is elementwise, so the same code serves `solve` and `fit_batch` (a batch
     stops when none of its problems improved; the others keep their best). `best` is a
     fit of this problem to continue from (its stages' steps are counted). A stage that a
     higher degree continues stops at the looser `SearchSettings.stage_stall`; if the
     degree kept is such a stage, it is finished at the plan's own stall from where it
-    stopped (the polish) before the arc and the bound.
+    stopped (the polish) before the arc.
     """
     stall = config.stall_chi2 if plan.stall_chi2 is None else plan.stall_chi2
     stop = Stopping.of(stall, plan.max_steps)
     loose_stop = Stopping.of(max(stall, search.stage_stall), plan.max_steps)
     # The PSF stage (`FitConfig.psf`) is for the kept fit: the one whose bound is wanted.
     # `psf` is read here only, not by the compiled fit: one compilation serves every mode.
-    psf = plan.uncertainty and config.psf != "none"
+    psf = plan.psf_stage and config.psf != "none"
     keep_psf = config.psf == "fit"
     # Neither is read by the compiled stage (the stall is `stop`'s data): one compilation
     # serves every PSF mode and stall threshold.
     config = dataclasses.replace(config, psf="auto", stall_chi2=FitConfig.stall_chi2)
-    finish = functools.partial(_finish, stage, bounds, stop, config=config, search=search)
+    finish = functools.partial(_finish, stage, stop, config=config, search=search)
     if config.path != "poly" or config.degree != "auto":
         res = stage(problem, config, stop)
-        if not plan.uncertainty:
-            return res
         kept, steps = finish(problem, res, psf=psf, always=keep_psf)
         return dataclasses.replace(kept, steps=res.steps + steps)
     degrees = sorted(set(config.degrees if plan.degrees is None else plan.degrees))
@@ -300,7 +294,7 @@ def _staged(
         res = stage(arc_problem, config, stop)
         total_steps = total_steps + res.steps
         keep = res.aic < best.aic + search.arc_aic_margin
-        if plan.uncertainty:  # the model kept, its PSF and bound (both, in a mixed batch)
+        if psf:  # the model kept and its PSF stage (both, in a mixed batch)
             if bool(jnp.any(keep)):
                 res, steps = finish(arc_problem, res, psf=psf, always=keep_psf)
                 total_steps = total_steps + jnp.where(keep, steps, 0)
@@ -308,7 +302,7 @@ def _staged(
                 best, steps = finish(poly, best, psf=psf, always=keep_psf)
                 total_steps = total_steps + jnp.where(keep, 0, steps)
         best = select(keep, res, best)
-    elif plan.uncertainty:
+    elif psf:
         best, steps = finish(poly, best, psf=psf, always=keep_psf)
         total_steps = total_steps + steps
     return dataclasses.replace(best, steps=total_steps)
@@ -330,7 +324,7 @@ def solve(
     earlier fit of the same problem (e.g. a race's winner). The arc is one more
     compilation (a new path model).
     """
-    return _staged(fit_stage, bound, without_offsets(problem), config, plan, best, search)
+    return _staged(fit_stage, without_offsets(problem), config, plan, best, search)
 
 
 def fit_batch(
@@ -357,10 +351,7 @@ def fit_batch(
     def stage(p, cfg, stop):
         return fit_stage_batch(placed(p, sharding), cfg, stop)
 
-    def bounds(p, r):
-        return bound_batch(placed(p, sharding), placed(r, sharding))
-
-    out = _staged(stage, bounds, problems, config, plan, best, search)
+    out = _staged(stage, problems, config, plan, best, search)
     return jax.tree.map(lambda x: x[:b], out)
 
 
@@ -554,7 +545,7 @@ def _race(
     # A view start needs the image path's shape, not its finest detail: the monocular
     # fits stop at the second-lowest candidate degree.
     mono_degrees = tuple(sorted(set(cfg.degrees))[:2]) if degree_race else None
-    mono_plan = Plan(arc=False, uncertainty=False, max_steps=search.mono_steps)
+    mono_plan = Plan(arc=False, psf_stage=False, max_steps=search.mono_steps)
 
     def pool_map(f, items):
         items = list(items)
@@ -636,7 +627,7 @@ def _loops(prep, ks, run, best, degree: int, arc: bool, search, workers) -> list
         j: np.repeat(np.asarray(best[j].r).mean(0, keepdims=True), len(best[j].r), 0)
         for j in looped
     }
-    race_plan = Plan(degrees=(degree,), arc=False, uncertainty=False, max_steps=search.race_steps)
+    race_plan = Plan(degrees=(degree,), arc=False, psf_stage=False, max_steps=search.race_steps)
 
     def phase(i):
         ps = [prep.problem_for(ks[j], tilts[j], starts[j][i]) for j in looped]
@@ -765,7 +756,7 @@ def search_dots(
     # compare starts, and stop at `race_steps` (the winner goes on).
     if degree_race:
         lowest = min(cfg.degrees)
-        plan = Plan(degrees=(lowest,), arc=False, uncertainty=False, max_steps=search.race_steps)
+        plan = Plan(degrees=(lowest,), arc=False, psf_stage=False, max_steps=search.race_steps)
     else:
         plan = Plan(arc=False)
     workers = default_workers() if search.workers is None else search.workers

@@ -325,11 +325,12 @@ def test_fit_that_does_not_converge_is_not_passed_off(folder, tmp_path, capsys):
 def test_batch_fit_matches_the_one_by_one_fit(folder, tmp_path):
     """`jaxblur fit --batch` (every dot in one vmapped `fit_batch`, sharded over the
     devices, a race's starts in threads) writes the paths of the dot-by-dot fit, and
-    compiles the vmapped stage and bound once each: every batch of the run, the later
-    ones of fewer dots included, is padded to one size and placed alike (`fit.placed`)."""
+    compiles the vmapped stage (which bounds its fits too) once: every batch of the run,
+    the later ones of fewer dots included, is padded to one size and placed alike
+    (`fit.placed`)."""
     from jaxblur import fit
 
-    programs = (fit._stage_batch_jit._cached, fit._bound_batch_jit._cached)
+    programs = (fit._stage_batch_jit._cached,)
     before = [p._cache_size() for p in programs]
     paths = {}
     for name, extra in (("each", []), ("batch", ["--batch"])):
@@ -343,7 +344,7 @@ def test_batch_fit_matches_the_one_by_one_fit(folder, tmp_path):
         res = json.loads(out.read_text())
         paths[name] = np.array([[m["D_mm"] for m in t["moments"]] for t in res["targets"]])
     grown = [p._cache_size() - n for p, n in zip(programs, before, strict=True)]
-    assert grown[0] <= 1 and grown[1] <= 1, f"vmapped stage, bound compiled {grown} times"
+    assert grown[0] <= 1, f"vmapped stage compiled {grown[0]} times"
     assert paths["batch"].shape == paths["each"].shape == (2, 8, 3)
     assert np.max(np.abs(paths["batch"] - paths["each"])) < 1e-3
 

@@ -209,20 +209,33 @@ def test_uncertainty_is_consistent(fits):
         assert 0.8 <= float(res.residual_rms) / float(res.noise_sigma) <= 1.3
 
 
-def test_uncertainty_false_skips_only_the_uncertainty(scene, fits):
-    """`Plan(uncertainty=False)` (the search's monocular and race fits) is the same fit
-    with D_cov, D_sd and crlb_mm left NaN, and without the kept fit's PSF stage: the same
-    as `FitConfig(psf="none")` (which shares the compiled fit), and no better in AIC than
-    the default (the PSF stage keeps only what lowers it, and runs only where it is
-    predicted to, `SearchSettings.psf_gain`)."""
+def test_a_stage_bounds_its_own_fit(scene, fits):
+    """Every stage ends with the bound at its solution, from the Jacobian LM linearised
+    there: the figures of `fit.bound` (a Jacobian pass of its own) on the stage's problem,
+    the PSF held sharp or free. `Plan(psf_stage=False)` (the search's
+    monocular and race fits) is the fit of `FitConfig(psf="none")` (which shares the
+    compiled fit), bound included, and no better in AIC than the default (the PSF stage
+    keeps only what lowers it, and runs only where it is predicted to,
+    `SearchSettings.psf_gain`)."""
     _, problems, _, _, _ = scene
-    bare = solve(problems[0], plan=Plan(uncertainty=False))
+    prob = fit.without_offsets(problems[0])
+    two = dataclasses.replace(prob, pin=fit.degree_pins(prob, 2))
+    freed = dataclasses.replace(two, pin=fit.psf_pins(two.pin, free=True))
+    for problem in (two, freed):  # the PSF held sharp (the search's stages) and free
+        res = fit.fit_stage(problem, FitConfig(), fit.Stopping.of(FitConfig.stall_chi2))
+        again, gain = fit.bound(problem, res)
+        assert np.all(np.isfinite(np.asarray(res.D_sd))) and float(res.crlb_mm) > 0
+        for name in ("D_cov", "D_sd", "V_sd", "crlb_mm"):
+            np.testing.assert_allclose(
+                np.asarray(getattr(res, name)), np.asarray(getattr(again, name)), rtol=1e-8
+            )
+        assert float(res.psf_gain) == pytest.approx(float(gain), rel=1e-6, abs=1e-6)
+    bare = solve(problems[0], plan=Plan(psf_stage=False))
     sharp = solve(problems[0], FitConfig(psf="none"))
     np.testing.assert_allclose(np.asarray(bare.D), np.asarray(sharp.D), atol=1e-12, rtol=0)
     assert int(bare.steps) == int(sharp.steps) and float(bare.aic) == float(sharp.aic)
+    assert float(bare.crlb_mm) == float(sharp.crlb_mm)
     assert float(fits[0].aic) <= float(bare.aic) and int(fits[0].steps) >= int(bare.steps)
-    assert np.isnan(float(bare.crlb_mm)) and np.all(np.isnan(np.asarray(bare.D_sd)))
-    assert np.all(np.isnan(np.asarray(bare.D_cov)))
 
 
 def test_psf_score_predicts_the_psf_stage(scene):
@@ -244,13 +257,7 @@ def test_psf_score_predicts_the_psf_stage(scene):
     for p in (blurred, prob):
         held = solve(p, FitConfig(psf="none"))
         freed = solve(p, FitConfig(psf="fit"))
-        if int(held.degree) < 0:  # the arc kept: its problem, as the search builds it
-            arc = dataclasses.replace(p.path, arc=jnp.ones_like(p.path.arc))
-            pin = fit.layout_pins(arc, p.cD0.shape[0], p.cr0.shape[0])
-            kept = dataclasses.replace(p, path=arc, pin=fit.with_photometry_pins(pin, p))
-        else:
-            kept = dataclasses.replace(p, pin=fit.degree_pins(p, held.degree))
-        _, gain = fit.bound(fit.without_offsets(kept), held)
+        gain = held.psf_gain  # its stage's, as the search reads it
         gained = float(held.chi2 - freed.chi2)
         assert abs(float(gain) - gained) < 0.5 + 0.05 * gained, (float(gain), gained)
         gains.append(float(gain))
@@ -280,7 +287,7 @@ def test_relaxation_solves_lms_step_as_cholesky_does(scene):
     equations (`lineax.Normal(relax.SSOR(...))`, `FitConfig(linear_solver=)`) gives the
     path that Cholesky gives, to 1e-6 mm (one stage, degree 2: one more compilation)."""
     _, problems, _, _, _ = scene
-    one = Plan(degrees=(2,), arc=False, uncertainty=False)
+    one = Plan(degrees=(2,), arc=False, psf_stage=False)
     chol = solve(problems[0], plan=one)
     ssor = lx.Normal(relax.SSOR(omega=1.2, max_steps=20000, rtol=1e-14))
     relaxed = solve(problems[0], FitConfig(linear_solver=ssor), plan=one)
@@ -298,7 +305,7 @@ def test_non_convergence_is_reported(scene, fits):
     assert not bool(res.converged) and int(res.steps) < int(fits[1].steps)
     # The dynamic limit, on one stage (degree 2): at most 2 steps, not converged; with a
     # limit it does not reach, the same fit as without one.
-    one = Plan(degrees=(2,), arc=False, uncertainty=False)
+    one = Plan(degrees=(2,), arc=False, psf_stage=False)
     capped = solve(problems[1], plan=dataclasses.replace(one, max_steps=2))
     assert int(capped.steps) <= 2 and not bool(capped.converged)
     free = solve(problems[1], plan=one)
@@ -314,7 +321,7 @@ def test_stall_threshold_is_data_of_the_stopping_rule(scene):
     threshold above any step's gain stops at the first accepted step, one below the
     default runs longer."""
     _, problems, _, _, _ = scene
-    one = Plan(degrees=(2,), arc=False, uncertainty=False)
+    one = Plan(degrees=(2,), arc=False, psf_stage=False)
     p = problems[1]
     default = solve(p, plan=one)
     loose = solve(p, plan=dataclasses.replace(one, stall_chi2=1e12))
