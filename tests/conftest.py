@@ -13,9 +13,10 @@ from jaxblur.formats import problem
 jax.config.update("jax_enable_x64", True)
 # One on-disk compile cache for the session (`jaxblur.enable_compile_cache`), new and
 # empty, removed at the end: the `jaxblur` commands that tests and notebooks run in
-# subprocesses load what the suite compiled for the same sizes; nothing is written to the
-# user's cache, and the suite does the same work wherever it runs. test_cli.py tests the
-# cache itself in subprocesses with folders of their own. Under pytest-xdist the
+# subprocesses, and the notebooks' kernels (tests/test_notebooks.py), load what the suite
+# compiled for the same sizes; nothing is written to the user's cache, and the suite does
+# the same work wherever it runs. test_cli.py tests the cache itself in subprocesses with
+# folders of their own. Under pytest-xdist the
 # controller makes the folder and its workers (started after this import, with its
 # environment) share it; the controller removes it when they are done.
 _SHARED = "JAXBLUR_TESTS_CACHE"

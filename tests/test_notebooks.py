@@ -100,6 +100,10 @@ def test_notebook_runs(name, tmp_path, monkeypatch):
     # where tests/conftest.py checks results against their schema.
     monkeypatch.setenv("TMPDIR", str(tmp_path))
     nb = nbformat.read(NOTEBOOKS / name, as_version=4)
+    # The kernel loads what the suite compiled for the same sizes from the session's
+    # compile cache (tests/conftest.py; `JAXBLUR_CACHE_DIR` is inherited), as the
+    # `jaxblur` command would: a notebook is not the place its compilations are tested.
+    nb.cells.insert(0, nbformat.v4.new_code_cell("import jaxblur\njaxblur.enable_compile_cache()"))
     out = _execute(nb, tmp_path)
     # Every code cell ran (nbclient raises CellExecutionError on the first that fails).
     for cell in out.cells:
