@@ -357,9 +357,9 @@ def fit_capture(
     on_dot = on_dot or (lambda event: None)
     if settings.batch and jax.default_backend() == "cpu":
         warnings.warn(
-            "a vmapped batch (--batch, Settings.batch) on CPU is no faster than dot by dot, "
-            "and on some captures XLA's CPU runtime never returns from it (docs/results.md, "
-            "'Fit'): batches are for accelerators",
+            "a vmapped batch (--batch, Settings.batch) on CPU is no faster than dot by dot "
+            "and compiles for longer (docs/results.md, 'Batches on CPU'): batches are for "
+            "accelerators",
             stacklevel=2,
         )
     auto = settings.gain == "auto"
