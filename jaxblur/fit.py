@@ -495,8 +495,8 @@ def _solve_z(problem: FitProblem, config: FitConfig, stop: Stopping):
         ok = (sol.result == optx.RESULTS.successful) & (steps < stop.step_limit)
         # The residuals at the solution and their Jacobian are the solver's own at its last
         # accepted point (LM accepts its first step, and `max_steps` ≥ 1): no render of
-        # both crops again, and the bound needs no program of its own (its Jacobian pass
-        # through the renderer compiled as long as the stage did).
+        # both crops again, and the bound needs no program of its own, which traced and
+        # compiled the renderer's Jacobian pass a second time.
         f_info = sol.state.inner.f_info
         return sol.value, steps, ok, f_info.residual, f_info.jac.as_matrix()
     with warnings.catch_warnings():
@@ -665,7 +665,7 @@ _coverage_jit = persistent_jit(mean_coverage)
 def fit_stage(problem: FitProblem, config: FitConfig, stop: Stopping) -> FitResult:
     """One LM stage from the problem's start, stopped by `stop` (and LM's own test), with
     the bound at its solution (the Fisher information from the Jacobian LM linearised
-    there; `bound`'s figures to the bit). Jitted."""
+    there; `bound`'s figures to rounding). Jitted."""
     return _stage_jit(problem, config, stop)
 
 

@@ -183,14 +183,12 @@ Runner = Callable[[list[FitProblem], Plan, "list[FitResult] | None"], list[FitRe
 def _psf_stage(stage, stop, problem: FitProblem, result: FitResult, config, always: bool):
     """`result` (a fit of `problem`) once more with both cameras' PSF variances free,
     warm-started: kept `always` (`FitConfig.psf` "fit") or where its AIC is lower (batched
-    or not). Returns (the problem with the kept fit's pins, for its bound; the kept fit;
-    the PSF fit's steps)."""
+    or not), with its own bound. Returns (the kept fit, the PSF fit's steps)."""
     free = dataclasses.replace(warm_start(problem, result), pin=psf_pins(problem.pin, free=True))
     res = stage(free, config, stop)
     better = jnp.ones(res.aic.shape, bool) if always else res.aic < result.aic
     keep = jnp.isfinite(res.aic) & better
-    pin = jnp.where(keep[..., None], free.pin, problem.pin)
-    return dataclasses.replace(problem, pin=pin), select(keep, res, result), res.steps
+    return select(keep, res, result), res.steps
 
 
 def _finish(stage, stop, problem, result, config, search, psf: bool, always: bool):
@@ -200,7 +198,7 @@ def _finish(stage, stop, problem, result, config, search, psf: bool, always: boo
     tried = jnp.full(result.psf_gain.shape, always) | (result.psf_gain > search.psf_gain)
     if not (psf and bool(jnp.any(tried))):
         return result, 0
-    _, freed, steps = _psf_stage(stage, stop, problem, result, config, always)
+    freed, steps = _psf_stage(stage, stop, problem, result, config, always)
     return select(tried, freed, result), jnp.where(tried, steps, 0)
 
 
@@ -235,8 +233,8 @@ def _staged(
     keep the smallest AIC.
 
     `stage` solves one stage (`fit_stage`, or its batch), each fit with its own bound;
-    the PSF stage is for the kept fit only (`plan.psf_stage`). The
-    selection is elementwise, so the same code serves `solve` and `fit_batch` (a batch
+    the PSF stage is for the kept fit only (`plan.psf_stage`). The selection is
+    elementwise, so the same code serves `solve` and `fit_batch` (a batch
     stops when none of its problems improved; the others keep their best). `best` is a
     fit of this problem to continue from (its stages' steps are counted). A stage that a
     higher degree continues stops at the looser `SearchSettings.stage_stall`; if the

@@ -16,9 +16,9 @@ jax.config.update("jax_enable_x64", True)
 # subprocesses, and the notebooks' kernels (tests/test_notebooks.py), load what the suite
 # compiled for the same sizes; nothing is written to the user's cache, and the suite does
 # the same work wherever it runs. test_cli.py tests the cache itself in subprocesses with
-# folders of their own. Under pytest-xdist the
-# controller makes the folder and its workers (started after this import, with its
-# environment) share it; the controller removes it when they are done.
+# folders of their own. Under pytest-xdist the controller makes the folder and its workers
+# (started after this import, with its environment) share it; the controller removes it
+# when they are done.
 _SHARED = "JAXBLUR_TESTS_CACHE"
 _OWNER = _SHARED not in os.environ
 if _OWNER:

@@ -212,11 +212,10 @@ def test_uncertainty_is_consistent(fits):
 def test_a_stage_bounds_its_own_fit(scene, fits):
     """Every stage ends with the bound at its solution, from the Jacobian LM linearised
     there: the figures of `fit.bound` (a Jacobian pass of its own) on the stage's problem,
-    the PSF held sharp or free. `Plan(psf_stage=False)` (the search's
-    monocular and race fits) is the fit of `FitConfig(psf="none")` (which shares the
-    compiled fit), bound included, and no better in AIC than the default (the PSF stage
-    keeps only what lowers it, and runs only where it is predicted to,
-    `SearchSettings.psf_gain`)."""
+    the PSF held sharp or free. `Plan(psf_stage=False)` (the search's monocular and race
+    fits) is the fit of `FitConfig(psf="none")` (which shares the compiled fit), bound
+    included, and no better in AIC than the default (the PSF stage keeps only what lowers
+    it, and runs only where it is predicted to, `SearchSettings.psf_gain`)."""
     _, problems, _, _, _ = scene
     prob = fit.without_offsets(problems[0])
     two = dataclasses.replace(prob, pin=fit.degree_pins(prob, 2))
