@@ -8,7 +8,8 @@ the thread it ran in (the race's starts run in `search.default_workers()` thread
 so the stages' times add up to more than the dot's). Then each camera's image and its
 Jacobian (`render.mean_coverage_jacobian`), the image's sub-sample scan alone, and one
 linearisation of the whole residual vector (what an LM step costs besides its small linear
-algebra), timed at the problem's start.
+algebra), timed at the problem's start; beside them the coverage kernel vmapped over the
+sub-samples on one fixed patch, nothing sliced or placed (the scan's arithmetic alone).
 
     python experiments/stage_profile.py                 # 10 px, seed 1
     python experiments/stage_profile.py --blur 30 --seed 2 --repeats 3
@@ -36,7 +37,8 @@ from jaxblur import fit, search
 from jaxblur.io import load_capture
 from jaxblur.pipeline import fit_capture
 from jaxblur.prepare import prepare_capture
-from jaxblur.render import smp
+from jaxblur.render import coverage, smp
+from jaxblur.render.rays import patch_shape
 from jaxblur.synth import synthesize
 
 
@@ -83,8 +85,22 @@ def components(capture) -> dict:
         r, lin = jax.linearize(lambda z: fit.residuals(z, p), z)
         return r, jax.vmap(lin, out_axes=1)(jnp.eye(z.shape[0]))
 
+    # The kernel's arithmetic alone: every sub-sample on one fixed patch of the patch's
+    # size, vmapped, nothing sliced or placed.
+    hp, wp = patch_shape(crop)
+    planes, ok = coverage.ray_planes(crop)
+    planes, ok = planes[:, :, :hp, :wp], ok[:, :hp, :wp]
+
+    def kernel(r, D):
+        cov = coverage.coverage_kernel
+        return jax.vmap(lambda r, D: cov(planes, ok, crop.origin, p.target.radius_mm, r, D, "box"))(
+            r, D
+        )
+
     return {
         "sub_samples": int(r_sub.shape[0]),
+        "patch": [hp, wp],
+        "kernel_vmapped_ms": _median_ms(jax.jit(kernel), r_sub, D_sub),
         "crop": list(crop.shape),
         "image_and_jacobian_ms": _median_ms(
             jax.jit(smp.mean_coverage_jacobian), crop, p.target, r_sub, D_sub, dpose
@@ -134,7 +150,9 @@ def main(argv: list[str] | None = None) -> dict:
         f"{sum(s[1] for s in stages)} steps in {len(stages)} stages; at the start, "
         f"{parts['sub_samples']} sub-samples on {parts['crop']} crops: a camera's image and "
         f"Jacobian {parts['image_and_jacobian_ms']:.1f} ms (its scan alone "
-        f"{parts['image_scan_ms']:.1f} ms), one linearisation {parts['linearisation_ms']:.1f} ms"
+        f"{parts['image_scan_ms']:.1f} ms; the kernel vmapped over the sub-samples on one "
+        f"{parts['patch']} patch {parts['kernel_vmapped_ms']:.1f} ms), one linearisation "
+        f"{parts['linearisation_ms']:.1f} ms"
     )
     out = {
         "dot_s": dot_s,
