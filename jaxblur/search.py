@@ -195,8 +195,10 @@ def _finish(stage, stop, problem, result, config, search, psf: bool, always: boo
     """With `psf`, the kept fit's PSF stage (`_psf_stage`), `always` or where its bound
     predicts a gain (`FitResult.psf_gain` over `SearchSettings.psf_gain`; every stage
     bounds its own fit, batched or not). Returns (the kept fit, the PSF stage's steps)."""
+    if not psf:
+        return result, 0
     tried = jnp.full(result.psf_gain.shape, always) | (result.psf_gain > search.psf_gain)
-    if not (psf and bool(jnp.any(tried))):
+    if not bool(jnp.any(tried)):
         return result, 0
     freed, steps = _psf_stage(stage, stop, problem, result, config, always)
     return select(tried, freed, result), jnp.where(tried, steps, 0)
@@ -251,10 +253,12 @@ def _staged(
     # Neither is read by the compiled stage (the stall is `stop`'s data): one compilation
     # serves every PSF mode and stall threshold.
     config = dataclasses.replace(config, psf="auto", stall_chi2=FitConfig.stall_chi2)
-    finish = functools.partial(_finish, stage, stop, config=config, search=search)
+    finish = functools.partial(
+        _finish, stage, stop, config=config, search=search, psf=psf, always=keep_psf
+    )
     if config.path != "poly" or config.degree != "auto":
         res = stage(problem, config, stop)
-        kept, steps = finish(problem, res, psf=psf, always=keep_psf)
+        kept, steps = finish(problem, res)
         return dataclasses.replace(kept, steps=res.steps + steps)
     degrees = sorted(set(config.degrees if plan.degrees is None else plan.degrees))
     total_steps = 0 if best is None else best.steps
@@ -292,16 +296,16 @@ def _staged(
         res = stage(arc_problem, config, stop)
         total_steps = total_steps + res.steps
         keep = res.aic < best.aic + search.arc_aic_margin
-        if psf:  # the model kept and its PSF stage (both, in a mixed batch)
-            if bool(jnp.any(keep)):
-                res, steps = finish(arc_problem, res, psf=psf, always=keep_psf)
-                total_steps = total_steps + jnp.where(keep, steps, 0)
-            if not bool(jnp.all(keep)):
-                best, steps = finish(poly, best, psf=psf, always=keep_psf)
-                total_steps = total_steps + jnp.where(keep, 0, steps)
+        # The model kept and its PSF stage (both, in a mixed batch).
+        if bool(jnp.any(keep)):
+            res, steps = finish(arc_problem, res)
+            total_steps = total_steps + jnp.where(keep, steps, 0)
+        if not bool(jnp.all(keep)):
+            best, steps = finish(poly, best)
+            total_steps = total_steps + jnp.where(keep, 0, steps)
         best = select(keep, res, best)
-    elif psf:
-        best, steps = finish(poly, best, psf=psf, always=keep_psf)
+    else:
+        best, steps = finish(poly, best)
         total_steps = total_steps + steps
     return dataclasses.replace(best, steps=total_steps)
 
