@@ -12,6 +12,9 @@ import dataclasses
 import json
 import os
 import shutil
+import subprocess
+import sys
+import textwrap
 import warnings
 
 import cv2
@@ -430,6 +433,56 @@ def _race_log(prep, sabotage: bool):
 
     (res,) = fit_dots(prep, [0], run)
     return res, raced, stereo
+
+
+# What the race's threads run besides the LM stage, two at once (`search._race`): each
+# dot's problem from another start (`PreparedCapture.problem_for`). Prints "done" when
+# both threads have finished.
+_THREADS = textwrap.dedent(
+    """
+    import sys, threading
+    import numpy as np
+    import jaxblur
+    from jaxblur.io import load_capture
+    from jaxblur.prepare import prepare_capture
+
+    jaxblur.enable_compile_cache()
+    prep = prepare_capture(load_capture(sys.argv[1]))
+    r0, D0 = prep.inits[0]
+
+    def work(seed):
+        rng = np.random.default_rng(seed)
+        for _ in range(150):
+            np.asarray(prep.problem_for(0, r0 + 1e-3 * rng.normal(size=r0.shape), D0).cD0)
+
+    threads = [threading.Thread(target=work, args=(s,)) for s in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    print("done")
+    """
+)
+
+
+def test_two_threads_build_problems_at_once(tmp_path):
+    """Two threads that build a dot's problems at once, as the race's do, both finish.
+    XLA:CPU can wait forever when two threads run programs that nest a batch of LAPACK
+    solves (docs/design/threads.md: `path.fit_coefficients` jitted whole, whose arc fit
+    solves a batch of least-squares problems, stopped both threads within ~100 calls on
+    16 moments, 2 cores): a change that puts such a program in the race's way fails here
+    instead of hanging a user's fit. 16 moments, so that the path model has the arc."""
+    synth.synthesize(tmp_path / "cap", seed=0, blur_px=10.0, n_targets=1)
+    try:
+        out = subprocess.run(
+            [sys.executable, "-c", _THREADS, str(tmp_path / "cap")],
+            capture_output=True,
+            text=True,
+            timeout=240,
+        )
+    except subprocess.TimeoutExpired:
+        pytest.fail("two threads building problems were still waiting after 240 s")
+    assert out.returncode == 0 and out.stdout.strip() == "done", out.stderr[-2000:]
 
 
 def test_stereo_starts_are_raced_only_when_no_view_start_fits(run):
