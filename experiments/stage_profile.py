@@ -6,7 +6,7 @@ times more; each call of the LM stage that the search makes (`search.fit_stage`,
 here to time it to completion) is listed with its steps, its wall time, the time a step and
 the thread it ran in (the race's starts run in `search.default_workers()` threads at once,
 so the stages' times add up to more than the dot's). Then each camera's image and its
-Jacobian (`render.mean_coverage_jacobian`), the image's sub-sample scan alone, and one
+Jacobian (`render.mean_coverage_jacobian`), the image alone as the primal renders it, and one
 linearisation of the whole residual vector (what an LM step costs besides its small linear
 algebra), timed at the problem's start; beside them the coverage kernel vmapped over the
 sub-samples on one fixed patch, nothing sliced or placed (the scan's arithmetic alone).
@@ -73,7 +73,8 @@ def _median_ms(f, *args, n: int = 20) -> float:
 
 
 def components(capture) -> dict:
-    """Each camera's image and Jacobian, the image's scan alone, one linearisation (ms)."""
+    """Each camera's image and Jacobian, the image alone (the primal's scan, not part of
+    the Jacobian's), one linearisation (ms)."""
     p = fit.without_offsets(prepare_capture(capture).problems[0])
     z = fit.initial_params(p)
     cD, cr, _ = fit.unpack(z, p)
@@ -149,7 +150,7 @@ def main(argv: list[str] | None = None) -> dict:
     print(
         f"{sum(s[1] for s in stages)} steps in {len(stages)} stages; at the start, "
         f"{parts['sub_samples']} sub-samples on {parts['crop']} crops: a camera's image and "
-        f"Jacobian {parts['image_and_jacobian_ms']:.1f} ms (its scan alone "
+        f"Jacobian {parts['image_and_jacobian_ms']:.1f} ms (the image alone "
         f"{parts['image_scan_ms']:.1f} ms; the kernel vmapped over the sub-samples on one "
         f"{parts['patch']} patch {parts['kernel_vmapped_ms']:.1f} ms), one linearisation "
         f"{parts['linearisation_ms']:.1f} ms"
