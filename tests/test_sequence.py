@@ -51,7 +51,9 @@ def sequence(tmp_path_factory):
         moments=MOMENTS,
     )
     (seq / "cam1" / f"frame_{LOST:06d}.png").unlink()
-    cache = root / "cache"  # shared by the runs below: the later ones load the fit compiled
+    # The session's compile cache (tests/conftest.py): the runs below, and the fits in this
+    # process, load what this one compiled.
+    cache = Path(os.environ["JAXBLUR_CACHE_DIR"])
     run = _cli(["fit", str(seq), "--out", str(root / "out"), "-q"], cache)
     return root, seq, truth, cache, run
 
