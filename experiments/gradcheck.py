@@ -27,7 +27,7 @@ traceable; only the model's geometry (the crops) depends on the calibration, and
 all the derivative needs.
 
     python experiments/gradcheck.py            # all groups apart, 6 steps h, fx and baseline
-    python experiments/gradcheck.py --quick    # camera as one group, 3 steps h, fx only
+    python experiments/gradcheck.py --quick    # 3 steps h, fx only
 
 `main` returns a dict of the results; the process exits 1 if a check fails.
 """
@@ -83,65 +83,50 @@ def renderer_problem(moments: int = 4, size: int = 40):
     return cam, (u0, v0, size, size), jnp.asarray(r), jnp.asarray(D)
 
 
-def renderer_groups(
-    substeps: int = 2, *, combine_camera: bool = False
-) -> dict[str, tuple[Callable, jnp.ndarray, jnp.ndarray]]:
+def renderer_groups(substeps: int = 2) -> dict[str, tuple[Callable, jnp.ndarray, jnp.ndarray]]:
     """{group: (f(u) → image, u0 = 0, scale)}: each group's parameters as one flat vector
     x = x0 + scale · u, in units of its typical step `scale` (one per parameter).
 
-    combine_camera: one group for the camera's intrinsics, distortion and pose together
-    (one compilation instead of three, for --quick)."""
+    Every group is a slice of one jitted image of all the parameters at once (moments'
+    r and D, fx fy cx cy, k1 k2 p1 p2 k3, rvec t, radius, background and contrast), moved
+    along that group's coordinates only: its jvp and vjp are compiled once for all the
+    groups rather than once a group."""
     cam, (u0, v0, w, h), r0, D0 = renderer_problem()
-    target = DotTarget(5.0)
-    phot = Photometry(20.0, 180.0)
-    crop0 = make_ray_grid(cam, u0, v0, w, h)
+    n = r0.size
     rvec0 = matrix_to_rodrigues(cam.R)
-
-    def img(crop=crop0, tg=target, ph=phot, r=r0, D=D0):
-        return render_smp(crop, tg, ph, r, D, substeps=substeps)
-
-    def with_cam(c):
-        return make_ray_grid(c, u0, v0, w, h)
-
-    def intr(k):
-        return img(crop=with_cam(Camera(k[0], k[1], k[2], k[3], cam.skew, cam.dist, cam.R, cam.t)))
-
-    def dist(d):
-        return img(crop=with_cam(Camera(cam.fx, cam.fy, cam.cx, cam.cy, cam.skew, d, cam.R, cam.t)))
-
-    def pose(p):
-        c = Camera(cam.fx, cam.fy, cam.cx, cam.cy, cam.skew, cam.dist, rodrigues_to_matrix(p[:3]))
-        return img(crop=with_cam(eqx.tree_at(lambda c: c.t, c, p[3:])))
-
-    def camera(x):  # fx fy cx cy | k1 k2 p1 p2 k3 | rvec | t
-        c = Camera(x[0], x[1], x[2], x[3], cam.skew, x[4:9], rodrigues_to_matrix(x[9:12]))
-        return img(crop=with_cam(eqx.tree_at(lambda c: c.t, c, x[12:15])))
-
     k0 = jnp.stack([cam.fx, cam.fy, cam.cx, cam.cy])
-    groups = {
-        "rotations r": (lambda x: img(r=x.reshape(r0.shape)), r0.ravel(), 0.01),
-        "positions D": (lambda x: img(D=x.reshape(D0.shape)), D0.ravel(), 0.1),
-    }
-    if combine_camera:
-        x0 = jnp.concatenate([k0, cam.dist, rvec0, cam.t])
-        sc = jnp.concatenate([jnp.ones(4), jnp.full(11, 1e-3)])
-        groups["camera: intrinsics, distortion, pose"] = (camera, x0, sc)
-    else:
-        groups["intrinsics fx fy cx cy"] = (intr, k0, 1.0)
-        groups["distortion k1 k2 p1 p2 k3"] = (dist, cam.dist, 1e-3)
-        groups["camera pose rvec t"] = (pose, jnp.concatenate([rvec0, cam.t]), 1e-3)
-    groups["radius"] = (lambda x: img(tg=DotTarget(x[0])), jnp.array([5.0]), 0.01)
-    groups["photometry b a"] = (
-        lambda x: img(ph=Photometry(x[0], x[1])),
-        jnp.array([20.0, 180.0]),
-        1.0,
+    x_all = jnp.concatenate(
+        [r0.ravel(), D0.ravel(), k0, cam.dist, rvec0, cam.t, jnp.array([5.0, 20.0, 180.0])]
     )
 
-    def in_units(f, x0, sc):
-        sc = jnp.broadcast_to(jnp.asarray(sc, x0.dtype), x0.shape)
-        return jax.jit(lambda u: f(x0 + sc * u)), jnp.zeros_like(x0), sc
+    @jax.jit
+    def image(x):
+        k, d, p = x[2 * n : 2 * n + 4], x[2 * n + 4 : 2 * n + 9], x[2 * n + 9 : 2 * n + 15]
+        c = Camera(k[0], k[1], k[2], k[3], cam.skew, d, rodrigues_to_matrix(p[:3]))
+        crop = make_ray_grid(eqx.tree_at(lambda c: c.t, c, p[3:]), u0, v0, w, h)
+        radius, b, a = x[2 * n + 15], x[2 * n + 16], x[2 * n + 17]
+        r, D = x[:n].reshape(r0.shape), x[n : 2 * n].reshape(D0.shape)
+        return render_smp(crop, DotTarget(radius), Photometry(b, a), r, D, substeps=substeps)
 
-    return {k: in_units(f, x, sc) for k, (f, x, sc) in groups.items()}
+    at = 2 * n
+    groups = {
+        "rotations r": (slice(0, n), 0.01),
+        "positions D": (slice(n, at), 0.1),
+        "intrinsics fx fy cx cy": (slice(at, at + 4), 1.0),
+        "distortion k1 k2 p1 p2 k3": (slice(at + 4, at + 9), 1e-3),
+        "camera pose rvec t": (slice(at + 9, at + 15), 1e-3),
+        "radius": (slice(at + 15, at + 16), 0.01),
+        "photometry b a": (slice(at + 16, at + 18), 1.0),
+    }
+
+    def in_units(where, sc):
+        # The group's columns of the identity, scaled: x = x_all + E u.
+        m = where.stop - where.start
+        E = jnp.zeros((x_all.size, m)).at[jnp.arange(where.start, where.stop), jnp.arange(m)]
+        E = E.set(sc)
+        return (lambda u: image(x_all + E @ u)), jnp.zeros(m), jnp.full(m, sc)
+
+    return {k: in_units(where, sc) for k, (where, sc) in groups.items()}
 
 
 def fd_table(f: Callable, x0, steps: list[float], seed: int = 0) -> dict:
@@ -161,7 +146,7 @@ def check_renderer(quick: bool) -> dict:
     """Part 1: check_grads pass/fail and the finite-difference table per group."""
     steps = [1e-1, 1e-3, 1e-5] if quick else [1e-1, 1e-2, 1e-3, 1e-4, 1e-5, 1e-6]
     results = {}
-    for name, (f, x0, _scale) in renderer_groups(combine_camera=quick).items():
+    for name, (f, x0, _scale) in renderer_groups().items():
         t0 = time.perf_counter()
         try:
             # eps in the group's own units, small enough that few pixels cross a piece
