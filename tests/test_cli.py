@@ -376,6 +376,17 @@ def _blank_left(path) -> None:
     cv2.imwrite(str(path / "left.png"), blank.astype(np.uint8))
 
 
+def _without_dot(path, k: int, half: int = 25) -> None:
+    """Paint target k of a synthetic capture (truth.json) out of both images: a square of
+    the background's level around its streak's centre."""
+    truth = json.loads((path / "truth.json").read_text())
+    for side in ("left", "right"):
+        image = cv2.imread(str(path / f"{side}.png"), cv2.IMREAD_UNCHANGED)
+        u, v = (int(round(x)) for x in truth["targets"][k][f"{side}_px"])
+        image[v - half : v + half, u - half : u + half] = round(truth["background"])
+        cv2.imwrite(str(path / f"{side}.png"), image)
+
+
 BAD_INPUTS = {
     # name: (how to break a copy of the capture, what the one-line error must name)
     "missing folder": (lambda p: shutil.rmtree(p), ["{p}", "not found"]),
@@ -578,20 +589,22 @@ def test_a_12_bit_camera_in_16_bit_files_is_masked_at_its_saturation(folder, tmp
 
 
 def test_a_wrong_radius_is_suspect_and_exits_1(folder, tmp_path, capsys, monkeypatch):
-    """capture.json says 5.5 mm for the 5 mm dots: the model cannot explain the crops, each
-    dot is "suspect" with a misfit warning, results are still written, and the exit status
-    is 1 with a line naming the dots. The misfit's residuals grow with the signal, and the
-    auto gain would read them as shot noise (gain 1.6) and weight them away (one dot then
-    "good", 1.7 mm off against a bound of 0.2 mm); they do not reach the dots' plateaus as
-    shot noise would, so the gain is refused (`Settings.auto_gain_plateau`). The verdict
-    reads the crops and the kept fit, however the search found it: the streak-end start
-    alone, without the rival and loop races that a misfit sets off."""
+    """capture.json says 5.5 mm for the 5 mm dot (the scene's second; the first painted
+    out): the model cannot explain the crops, the dot is "suspect" with a misfit warning,
+    results are still written, and the exit status is 1 with a line naming the dot. The
+    misfit's residuals grow with the signal, and the auto gain would read them as shot
+    noise and weight them away (measured: with the refusal off, the dot is left without
+    its misfit warning); they do not reach the dot's plateau as shot noise would, so the
+    gain is refused (`Settings.auto_gain_plateau`). The verdict reads the crops and the
+    kept fit, however the search found it: the streak-end start alone, without the rival
+    and loop races that a misfit sets off."""
     from jaxblur import search
 
     fast = functools.partial(search.SearchSettings, rival_misfit=np.inf, loop_misfit=np.inf)
     monkeypatch.setattr(search, "SearchSettings", fast)
     wrong = tmp_path / "wrong"
     shutil.copytree(folder, wrong)
+    _without_dot(wrong, 0)  # a misfit dot takes ≈ 30 s of LM steps: one is enough
     cj = json.loads((wrong / "capture.json").read_text())
     cj["target"]["radius_mm"] = 5.5  # 6 mm would grow the Jacobian ring: a compilation
     (wrong / "capture.json").write_text(json.dumps(cj))
@@ -601,9 +614,9 @@ def test_a_wrong_radius_is_suspect_and_exits_1(folder, tmp_path, capsys, monkeyp
         rc = cli.main(["fit", str(wrong), "--out", str(out), "--starts", "ends", "--quiet"])
     assert rc == 1
     res = json.loads(out.read_text())
-    for tg in res["targets"]:
-        assert tg["quality"] == "suspect", tg["warnings"]
-        assert "misfit" in {w["code"] for w in tg["warnings"]}
+    (tg,) = res["targets"]
+    assert tg["quality"] == "suspect", tg["warnings"]
+    assert "misfit" in {w["code"] for w in tg["warnings"]}
     assert "is suspect (misfit" in capsys.readouterr().err
 
 
