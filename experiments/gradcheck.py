@@ -120,10 +120,8 @@ def renderer_groups(substeps: int = 2) -> dict[str, tuple[Callable, jnp.ndarray,
     }
 
     def in_units(where, sc):
-        # The group's columns of the identity, scaled: x = x_all + E u.
-        m = where.stop - where.start
-        E = jnp.zeros((x_all.size, m)).at[jnp.arange(where.start, where.stop), jnp.arange(m)]
-        E = E.set(sc)
+        E = sc * jnp.eye(x_all.size)[:, where]  # the group's columns, scaled: x = x_all + E u
+        m = E.shape[1]
         return (lambda u: image(x_all + E @ u)), jnp.zeros(m), jnp.full(m, sc)
 
     return {k: in_units(where, sc) for k, (where, sc) in groups.items()}
