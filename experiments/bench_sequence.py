@@ -223,6 +223,14 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--exposure", type=float, default=None, help="s (default: half the period)")
     ap.add_argument("--moments", type=int, default=16)
     ap.add_argument("--rss", type=int, nargs="*", default=[], help="frame counts for peak RSS")
+    ap.add_argument(
+        "--chains",
+        type=int,
+        nargs="+",
+        default=[8, 1],
+        help="`fit_sequence(chain=)` values, each fitted in turn (the first gives the main "
+        "figures; 1: every frame searched alone)",
+    )
     ap.add_argument("--no-two", action="store_true", help="skip the two-process run")
     ap.add_argument("--keep", type=Path, default=None, help="keep the sequences and outputs here")
     args = ap.parse_args(argv)
@@ -243,29 +251,33 @@ def main(argv: list[str] | None = None) -> dict:
             )  # fmt: skip
             render_s = time.perf_counter() - t0
             seq = load_sequence(seq_dir)
-            events = []
-            out = tmp / f"out{seed}"
-            run = fit_sequence(seq, out, Settings(), on_frame=events.append)
-            t1 = time.perf_counter()
-            summary = finish_sequence(seq, out, Settings(), shapes=run.shapes)
-            finish_s = time.perf_counter() - t1
-            fitted = [e for e in events if e.stage == "fitted"]
-            later = fitted[1:]
-            dots = sum(e.dots for e in later)
-            secs = sum(e.seconds for e in later)
-            row = {
-                "seed": seed,
-                "render_s": render_s,
-                "first_frame_s": fitted[0].seconds,
-                "compile_count": run.compile_count,
-                "compiles_after_first": run.compiles_after_first,
-                "dots_per_s_dot_by_dot": dots / secs,
-                "median_frame_s": float(np.median([e.seconds for e in later])),
-                "finish_s": finish_s,
-                "repaired": summary.get("repaired", []),
-                **score(seq_dir, out),
-            }
+            by_chain = {}
+            for chain in args.chains:
+                events = []
+                out = tmp / f"out{seed}_chain{chain}"
+                run = fit_sequence(seq, out, Settings(), on_frame=events.append, chain=chain)
+                t1 = time.perf_counter()
+                summary = finish_sequence(seq, out, Settings(), shapes=run.shapes)
+                finish_s = time.perf_counter() - t1
+                fitted = [e for e in events if e.stage == "fitted"]
+                later = fitted[1:]
+                dots = sum(e.dots for e in later)
+                secs = sum(e.seconds for e in later)
+                by_chain[chain] = {
+                    "first_frame_s": fitted[0].seconds,
+                    "compile_count": run.compile_count,
+                    "compiles_after_first": run.compiles_after_first,
+                    "dots_per_s_dot_by_dot": dots / secs,
+                    "median_frame_s": float(np.median([e.seconds for e in later])),
+                    "finish_s": finish_s,
+                    "repaired": summary.get("repaired", []),
+                    **score(seq_dir, out),
+                }
+                print(f"seed {seed}, chain {chain}: {json.dumps(by_chain[chain], default=float)}")
+            row = {"seed": seed, "render_s": render_s, **by_chain[args.chains[0]]}
+            # The later chains run warm: their first frame compiles nothing.
             row["compile_s"] = row["first_frame_s"] - row["median_frame_s"]
+            row["chains"] = {str(c): v for c, v in by_chain.items()}
             if not args.no_two and seed == args.seeds[0]:
                 # The command line from the warm cache: one process (two threads for a
                 # dot's starts) against two processes (one thread each), same frames.

@@ -383,7 +383,7 @@ def _gather_skipped(skipped: list[dict], index: int, count: int) -> list[dict]:
 
 def _run_fit_sequence(args) -> int:
     from .io import CaptureError, check_output_path, load_sequence
-    from .sequence import finish_sequence, fit_sequence
+    from .sequence import finish_sequence, fit_sequence, process_frames
 
     flags = (("--left", args.left), ("--right", args.right), ("--csv", args.csv))
     for flag, value in flags + (("--plot", args.plot or None),):
@@ -406,12 +406,18 @@ def _run_fit_sequence(args) -> int:
         channel=args.channel,
         saturation=args.saturation,
     )
-    mine = list(seq.frames[index::count])
+    mine = process_frames(seq.frames, index, count, args.chain)
     settings = _settings(args)
     on_frame, bar = _frame_progress(not args.quiet, len(mine))
     try:
         run = fit_sequence(
-            seq, out_dir, settings, frames=mine, resume=not args.no_resume, on_frame=on_frame
+            seq,
+            out_dir,
+            settings,
+            frames=mine,
+            resume=not args.no_resume,
+            on_frame=on_frame,
+            chain=args.chain,
         )
     finally:
         bar.close()
@@ -879,6 +885,15 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="fit every frame again (default: keep the frame files of an earlier run with "
         "the same settings)",
+    )
+    seq.add_argument(
+        "--chain",
+        type=_positive_int,
+        default=8,
+        metavar="K",
+        help="frames in a run: each frame after a run's first is fitted first from the "
+        "paths its previous frame predicts, and searched from the single pair's starts "
+        "only where that fit is bad; 1: every frame searched alone (default: %(default)s)",
     )
     seq.add_argument(
         "--processes",

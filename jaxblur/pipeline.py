@@ -15,7 +15,7 @@ import dataclasses
 import logging
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import jax
@@ -36,7 +36,7 @@ from .prepare import PreparedCapture, Shapes, prepare_capture
 from .result import FittedTarget, model_name
 from .search import Plan, SearchSettings, as_batch, one_by_one, search_dots
 
-__all__ = ["Settings", "DotEvent", "fit_capture", "refit_dot"]
+__all__ = ["Settings", "DotEvent", "fit_capture", "nearest_starts", "refit_dot"]
 
 logger = logging.getLogger("jaxblur")
 
@@ -120,11 +120,14 @@ class DotEvent:
 
 
 def _fit_pass(
-    prep: PreparedCapture, settings: Settings, on_dot: Callable[[DotEvent], None]
+    prep: PreparedCapture,
+    settings: Settings,
+    on_dot: Callable[[DotEvent], None],
+    hints: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> list[FittedTarget]:
     """Every dot of a prepared capture through the search, at its noise model: one dot
     after another, or all of them as one batch (`Settings.batch`; each dot's `seconds`
-    then the batch's share)."""
+    then the batch's share). `hints`: the dots' predicted starts (`search.search_dots`)."""
     cfg, search = prep.config, settings.search
     gain = float(prep.gain) if prep.gain else None
     n = len(prep.problems)
@@ -138,7 +141,7 @@ def _fit_pass(
             w, h = prep.boxes[ks[0]][0][2:4]
             on_dot(DotEvent("compiling", 0, n, crop_px=(int(w), int(h)), shapes=prep.shapes))
         t0 = time.perf_counter()
-        found = search_dots(prep, ks, run, search)
+        found = search_dots(prep, ks, run, search, hints)
         jax.block_until_ready([s.result for s in found])
         dt = (time.perf_counter() - t0) / len(ks)
         for k, s in zip(ks, found, strict=True):
@@ -324,12 +327,40 @@ def _judge(prep: PreparedCapture, fitted: list[FittedTarget], settings: Settings
     return judged
 
 
+def nearest_starts(
+    prep: PreparedCapture,
+    starts: Sequence[tuple[np.ndarray, np.ndarray]],
+    gate_mm: float,
+    gate_paths: float,
+) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Each dot's nearest of the candidate paths `starts` (r0, D0), by the distance from
+    the candidate's centroid to the centroid of the dot's streak-end path, where it is
+    within `gate_mm` + `gate_paths` × the candidate's travel (first to last moment); the
+    dots with none so near are left out."""
+    out: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    if not starts:
+        return out
+    centre = np.array([np.mean(np.asarray(D), axis=0) for _, D in starts])
+    travel = np.array([np.linalg.norm(np.asarray(D)[-1] - np.asarray(D)[0]) for _, D in starts])
+    for k, (_, D0) in enumerate(prep.inits):
+        far = np.linalg.norm(centre - np.mean(np.asarray(D0), axis=0), axis=1)
+        i = int(np.argmin(far))
+        if far[i] <= gate_mm + gate_paths * travel[i]:
+            r, D = starts[i]
+            if np.shape(D) == np.shape(D0):
+                out[k] = (np.asarray(r, dtype=float), np.asarray(D, dtype=float))
+    return out
+
+
 def fit_capture(
     capture: Capture,
     settings: Settings | None = None,
     on_dot: Callable[[DotEvent], None] | None = None,
     *,
     shapes: Shapes | None = None,
+    starts: Sequence[tuple[np.ndarray, np.ndarray]] = (),
+    gate_mm: float = 5.0,
+    gate_paths: float = 1.0,
 ) -> tuple[list[FittedTarget], list[dict]]:
     """Detect, match and fit every dot of a capture. Returns (fitted dots, skipped dots
     with their reasons).
@@ -352,6 +383,10 @@ def fit_capture(
     residuals exceed the noise, also warns.
     `on_dot(DotEvent)` hears of each dot as it finishes. `shapes`: fit at least this crop
     size and these sizes (`prepare.Shapes`; a sequence's frames share one compilation so).
+    `starts`: paths (r0, D0) at the capture's moments that its dots may follow, e.g. as
+    a sequence's previous frame predicts them (`sequence.predicted_starts`): a dot within
+    the gate of one (`nearest_starts`) is fitted from it first, and searched from the
+    usual starts only where that fit is bad (`search.search_dots`).
     """
     settings = Settings() if settings is None else settings
     on_dot = on_dot or (lambda event: None)
@@ -370,7 +405,8 @@ def fit_capture(
         gain=None if auto else settings.gain,
         shapes=shapes,
     )
-    fitted = _fit_pass(prep, settings, on_dot)
+    hints = nearest_starts(prep, starts, gate_mm, gate_paths)
+    fitted = _fit_pass(prep, settings, on_dot, hints)
     if auto and fitted:
         g, se, extra = _pooled_gain(prep, fitted)
         shows = g > settings.auto_gain_z * se and extra > settings.auto_gain_var
@@ -402,7 +438,7 @@ def fit_capture(
                     seconds=f.seconds + a.seconds,
                     gain_shift_mm=float(path_error(np.asarray(f.result.D), np.asarray(a.result.D))),
                 )
-                for f, a in zip(_fit_pass(prep, settings, on_dot), first, strict=True)
+                for f, a in zip(_fit_pass(prep, settings, on_dot, hints), first, strict=True)
             ]
     v = _pooled_psf(fitted) if settings.fit.psf != "none" else 0.0
     if v > settings.psf_search_var:
@@ -412,7 +448,7 @@ def fit_capture(
         )
         logger.info(note)
         on_dot(DotEvent("refit", 0, len(fitted), note=note))
-        again = _fit_pass(prep.rebuilt(psf_search=True), settings, on_dot)
+        again = _fit_pass(prep.rebuilt(psf_search=True), settings, on_dot, hints)
         fitted = [
             dataclasses.replace(
                 b if b.result.aic < a.result.aic else a,

@@ -442,11 +442,14 @@ def mirrored_tilt(
     return np.stack([rx, ry, r[:, 2]], axis=1), angle
 
 
-def _mirrored(prep, ks, best, search) -> list[tuple[int, FitProblem]]:
+def _mirrored(prep, ks, best, search, skip=()) -> list[tuple[int, FitProblem]]:
     """Problems from the kept fits' tilts mirrored about each camera's line of sight
-    (`mirrored_tilt`), for the dots seen further than `twofold_deg` from it."""
+    (`mirrored_tilt`), for the dots seen further than `twofold_deg` from it, except the
+    dots `skip` (indices into `ks`)."""
     out = []
     for j, (k, b) in enumerate(zip(ks, best, strict=True)):
+        if j in skip:
+            continue
         for cam in prep.capture.rig.cameras:
             r, angle = mirrored_tilt(np.asarray(b.r), np.asarray(b.D), np.asarray(cam.center))
             if angle > search.twofold_deg:
@@ -526,13 +529,23 @@ def _pair_tilts(rig, left: FitResult, right: FitResult, min_deg: float):
 
 
 def _race(
-    prep, ks, run, plan, which, search, workers, best=None, best_problem=None, best_name=None
+    prep,
+    ks,
+    run,
+    plan,
+    which,
+    search,
+    workers,
+    best=None,
+    best_problem=None,
+    best_name=None,
+    hints=None,
 ):
     """Race dots `ks` from the starts named in `which` ("ends", "depth", "left", "right",
-    "paired") under `plan` (the lowest degree, or all stages where there is no degree
-    race): the winning fit, problem and start's name of each dot. `best`, `best_problem`,
-    `best_name`: earlier winners to race against (raced first: a later start wins an AIC
-    tie).
+    "paired", "predicted": each dot's (r0, D0) in `hints`) under `plan` (the lowest
+    degree, or all stages where there is no degree race): the winning fit, problem and
+    start's name of each dot. `best`, `best_problem`, `best_name`: earlier winners to race
+    against (raced first: a later start wins an AIC tie).
 
     With both view starts, their monocular fits' attitudes are paired across the views
     (`_pair_tilts`): each view start takes its view's candidate of the pair, and, where
@@ -585,6 +598,8 @@ def _race(
             return list(enumerate(first))
         if name == "depth":
             return [(j, prep.alternatives[k]) for j, k in enumerate(ks)]
+        if name == "predicted":
+            return [(j, prep.problem_for(k, *hints[k])) for j, k in enumerate(ks)]
         if name == "paired":
             return [
                 (j, prep.problem_for(ks[j], r, prep.inits[ks[j]][1])) for j, r in paired.items()
@@ -723,6 +738,7 @@ def search_dots(
     ks: Sequence[int],
     run: Runner,
     search: SearchSettings = SearchSettings(),
+    hints: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> list[Searched]:
     """Fit dots `ks` of a prepared capture from several starts each; keep the smallest AIC.
 
@@ -750,6 +766,12 @@ def search_dots(
     AIC). `run` fits a list of problems under a `Plan` (`one_by_one`, `as_batch`); the
     starts of a race run in `search.workers` threads, so `run` must be safe to call from
     several threads at once.
+
+    `hints`: a start (r0, D0) for some dots (by index k), e.g. the path that a marker's
+    previous frame predicts (`sequence.predicted_starts`). Such a dot is first fitted from
+    it alone; only where that fit is bad (`fallback_rms`) does the race above run, with
+    it as the first entrant. Every later check is the same, but for the mirrored tilt,
+    which the fit that predicted the start went through.
     """
     ks = list(ks)
     cfg = prep.config
@@ -762,9 +784,30 @@ def search_dots(
     else:
         plan = Plan(arc=False)
     workers = default_workers() if search.workers is None else search.workers
-    best, best_problem, best_name = _race(
-        prep, ks, run, plan, STARTS[search.starts], search, workers
-    )
+    hints = hints or {}
+    best, best_problem, best_name = [None] * len(ks), [None] * len(ks), [None] * len(ks)
+
+    def race(js, which, earlier=False):
+        if not js:
+            return
+        got = _race(
+            prep,
+            [ks[j] for j in js],
+            run,
+            plan,
+            which,
+            search,
+            workers,
+            *([[x[j] for j in js] for x in (best, best_problem, best_name)] if earlier else []),
+            hints=hints,
+        )
+        for j, b, p, name in zip(js, *got, strict=True):
+            best[j], best_problem[j], best_name[j] = b, p, name
+
+    hinted = [j for j, k in enumerate(ks) if k in hints]
+    race(hinted, ("predicted",))
+    race([j for j in range(len(ks)) if j not in hinted], STARTS[search.starts])
+    race([j for j in hinted if _fits_badly(best[j], search)], STARTS[search.starts], True)
     bad = (
         [j for j, b in enumerate(best) if _fits_badly(b, search)]
         if search.starts == "views"
@@ -787,7 +830,10 @@ def search_dots(
         )
         for j, r, p, name in zip(bad, more, more_problem, more_name, strict=True):
             best[j], best_problem[j], best_name[j] = r, p, name
-    mirrored = _mirrored(prep, ks, best, search)
+    # A predicted start's attitude is that of a fit that went through this check (its
+    # frame's, or the frame that predicted it): a mirrored race would only confirm it.
+    predicted = {j for j, name in enumerate(best_name) if name == "predicted"}
+    mirrored = _mirrored(prep, ks, best, search, skip=predicted)
     if mirrored:
         js, ps = zip(*mirrored, strict=True)
         for j, p, r in zip(js, ps, run(list(ps), plan, None), strict=True):

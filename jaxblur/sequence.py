@@ -55,6 +55,8 @@ __all__ = [
     "SequenceRun",
     "frame_path",
     "probe_shapes",
+    "predicted_starts",
+    "process_frames",
     "fit_sequence",
     "link_sequence",
     "continuity_start",
@@ -160,6 +162,38 @@ def probe_shapes(
     return shapes
 
 
+def predicted_starts(result: dict, ahead: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The paths that the good dots of a frame's result predict for a frame `ahead`
+    exposures later (its start after theirs; the frame period over the exposure, times the
+    frames between), at the same moments: two a dot, one for each order of its moments
+    (one pair does not tell which way it went). Each carries the path's last moment on,
+    at its velocity and at the acceleration between its end moments' velocities, with the
+    last moment's attitude held. They are starts for `pipeline.fit_capture(starts=)`,
+    nothing more: a fit from one is judged as any other."""
+    out = []
+    for tg in result.get("targets", []):
+        ms = tg.get("moments") or []
+        if tg.get("quality") != "good" or len(ms) < 2:
+            continue
+        if any(m.get("dD_dt_mm") is None or None in m["dD_dt_mm"] for m in (ms[0], ms[-1])):
+            continue
+        t = np.array([m["t"] for m in ms])
+        (D0, V0, r0, t0), (D1, V1, r1, t1) = _end(tg, False), _end(tg, True)
+        A = (V1 - V0) / (t1 - t0)  # mm per exposure², the same either way in time
+        for D, V, r, s in ((D1, V1, r1, t1), (D0, -V0, r0, 1.0 - t0)):
+            dt = (ahead + t - s)[:, None]
+            out.append((np.broadcast_to(r, (len(t), 3)).copy(), D + V * dt + 0.5 * A * dt**2))
+    return out
+
+
+def process_frames(frames: Sequence[int], index: int, count: int, chain: int) -> list[int]:
+    """The frames that process `index` of `count` fits: whole runs of `chain` consecutive
+    frames (`fit_sequence`), dealt out in turn, so that every frame is started as it
+    would be in one process."""
+    chain = max(int(chain), 1)
+    return [k for i, k in enumerate(frames) if (i // chain) % count == index]
+
+
 def _frame_info(seq: SequenceCapture, k: int, linked: bool = False) -> dict:
     return {
         "frame": int(k),
@@ -187,6 +221,22 @@ def _resumable(path: Path, seq: SequenceCapture, k: int, settings: dict, rig: st
     )
 
 
+def _starts_from_previous(seq, out_dir: Path, k: int, order: dict, chain: int, period: float):
+    """The starts that frame k's previous frame in its run predicts (`fit_sequence`), read
+    from its result file; none for a run's first frame or where that file is missing."""
+    i = order.get(int(k), 0)
+    if chain <= 1 or i % chain == 0:
+        return []
+    prev = seq.frames[i - 1]
+    try:
+        result = json.loads(frame_path(out_dir, prev).read_text())
+    except (OSError, ValueError):
+        return []
+    if result.get("complete") is not True:
+        return []
+    return predicted_starts(result, (int(k) - int(prev)) * period)
+
+
 def fit_sequence(
     seq: SequenceCapture,
     out_dir: str | Path,
@@ -196,9 +246,19 @@ def fit_sequence(
     resume: bool = True,
     on_frame: Callable[[FrameEvent], None] | None = None,
     shapes: Shapes | None = None,
+    chain: int = 8,
+    link: LinkSettings | None = None,
 ) -> SequenceRun:
     """Fit frames of a sequence, one result file per frame (`frame_path`), written
     atomically as each frame is done.
+
+    `chain`: the sequence's frames (`seq.frames`) fall into runs of this many; in a run,
+    each frame's dots are first fitted from the paths that the previous frame's good dots
+    predict (`predicted_starts`, matched within `link`'s gate: `pipeline.nearest_starts`),
+    and searched from the usual starts only where such a fit is bad; a run's first frame
+    (or one whose previous frame has no result) is searched as a single pair is. 1: every
+    frame searched alone. The runs, not the processes, decide each frame's starts: a
+    sequence shared by processes (`process_frames`) gets the same paths as one process.
 
     `frames` (default: all of `seq.frames`) lets several processes share a sequence.
     `resume`: a frame whose file exists, complete and with the same settings, calibration
@@ -225,6 +285,9 @@ def fit_sequence(
         todo.append(k)
     shapes = shapes if shapes is not None else probe_shapes(seq, settings, todo)
     run.shapes = shapes
+    link = LinkSettings() if link is None else link
+    order = {int(k): i for i, k in enumerate(seq.frames)}
+    period = 1.0 / (float(seq.spec.frame_rate_hz) * float(seq.spec.exposure_s))
     c_first = None
     for k in todo:
         done = len(run.fitted) + len(run.resumed) + len(run.skipped) + 1
@@ -242,8 +305,17 @@ def fit_sequence(
             if event.stage == "compiling" and event.shapes is not None:
                 used.append(event.shapes)
 
+        starts = _starts_from_previous(seq, out_dir, k, order, chain, period)
         try:
-            fitted, skipped = fit_capture(cap, settings, on_dot=on_dot, shapes=shapes)
+            fitted, skipped = fit_capture(
+                cap,
+                settings,
+                on_dot=on_dot,
+                shapes=shapes,
+                starts=starts,
+                gate_mm=link.gate_mm,
+                gate_paths=link.gate_paths,
+            )
         except DetectionError as err:
             # No dot found or matched in this frame (markers out of view, a dark frame):
             # a frame with nothing to fit, written as such, not the end of the run.

@@ -54,7 +54,9 @@ def sequence(tmp_path_factory):
     # The session's compile cache (tests/conftest.py): the runs below, and the fits in this
     # process, load what this one compiled.
     cache = Path(os.environ["JAXBLUR_CACHE_DIR"])
-    run = _cli(["fit", str(seq), "--out", str(root / "out"), "-q"], cache)
+    # Runs of 2 frames (`--chain`): frames 1 and 3 start from their previous frame's paths,
+    # and two processes (below) take a run each in turn.
+    run = _cli(["fit", str(seq), "--out", str(root / "out"), "-q", "--chain", "2"], cache)
     return root, seq, truth, cache, run
 
 
@@ -147,7 +149,9 @@ def _free_port() -> int:
 
 def test_two_processes_share_the_frames_and_get_the_same_paths(sequence):
     """jax.distributed with a coordinator on 127.0.0.1, one CPU device a process: each
-    fits every other frame, process 0 links them; the paths are those of one process."""
+    fits every other run of 2 frames (`--chain 2`: process 0 frames 0, 1 and 4, process 1
+    frames 2 and 3), process 0 links them; the paths are those of one process, the frames
+    after a run's first started from their previous frame's paths in both."""
     root, seq, _, cache, _ = sequence
     out = root / "out2"
     address = f"127.0.0.1:{_free_port()}"
@@ -169,6 +173,8 @@ def test_two_processes_share_the_frames_and_get_the_same_paths(sequence):
                 str(i),
                 "--coordinator",
                 address,
+                "--chain",
+                "2",
             ],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
@@ -302,3 +308,53 @@ def test_single_pair_flags_on_a_sequence_are_refused_by_name(sequence, capsys):
     for flag in (["--plot"], ["--csv", "t.csv"], ["--left", "a.png"]):
         assert main(["fit", str(seq), *flag]) == 3
         assert f"{flag[0]}: " in capsys.readouterr().err
+
+
+def test_a_frame_started_from_the_path_its_previous_frame_predicts(sequence):
+    """Frame 1's dots started from the paths that frame 0's fits predict (`predicted_starts`,
+    matched by `nearest_starts`) skip the race of the single pair's starts (no monocular
+    fit runs) and reach the path that race reaches to within half its bound (where the two
+    fits' stall rules stop: 0.29 of it measured; another minimum lies mm away); the prediction
+    itself lies within 1 mm of the truth (the hi-fi render's motion) at every moment."""
+    from jaxblur.pipeline import Settings, nearest_starts
+    from jaxblur.prepare import prepare_capture
+    from jaxblur.search import SearchSettings, one_by_one, search_dots
+    from jaxblur.sequence import frame_path, predicted_starts, probe_shapes
+
+    root, seq_dir, _, _, _ = sequence
+    seq = load_sequence(seq_dir)
+    shapes = probe_shapes(seq, Settings(), seq.frames)
+    prep = prepare_capture(seq.frame(1), shapes=shapes)
+    before = json.loads(frame_path(root / "out", 0).read_text())
+    starts = predicted_starts(before, 1.0 / (RATE * EXPOSURE))
+    assert len(starts) == 2 * MARKERS  # both orders of each good dot
+    hints = nearest_starts(prep, starts, gate_mm=5.0, gate_paths=1.0)
+    assert sorted(hints) == list(range(MARKERS))
+    xyz = ("x_mm", "y_mm", "z_mm")
+    true = {}
+    for t in _rows(seq_dir / "truth_trajectories.csv"):
+        if int(t["frame"]) == 1:
+            true.setdefault(int(t["id"]), []).append([float(t[c]) for c in xyz])
+    for _, D0 in hints.values():
+        off = min(np.max(np.linalg.norm(D0 - np.array(D), axis=1)) for D in true.values())
+        assert off < 1.0, off
+
+    kinds = []
+    inner = one_by_one(prep.config, SearchSettings())
+
+    def run(problems, plan, best=None):
+        kinds.extend(all(bool(np.any(np.asarray(w) > 0)) for w in p.weight) for p in problems)
+        return inner(problems, plan, best)
+
+    hinted = search_dots(prep, range(MARKERS), run, SearchSettings(), hints)
+    assert kinds and all(kinds), "a monocular fit ran for a dot with a good predicted start"
+    searched = search_dots(prep, range(MARKERS), inner, SearchSettings())
+    for a, b in zip(hinted, searched, strict=True):
+        shift = float(
+            np.max(np.linalg.norm(np.asarray(a.result.D) - np.asarray(b.result.D), axis=1))
+        )
+        assert shift < 0.5 * float(b.result.crlb_mm), (shift, float(b.result.crlb_mm))
+        assert bool(a.result.converged)
+    # A start outside every dot's gate is not taken: the dots are searched as a pair is.
+    far = [(r, D + 100.0) for r, D in starts]
+    assert nearest_starts(prep, far, gate_mm=5.0, gate_paths=1.0) == {}

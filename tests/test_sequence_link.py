@@ -21,6 +21,8 @@ from jaxblur.sequence import (
     continuity_start,
     frame_path,
     link_sequence,
+    predicted_starts,
+    process_frames,
 )
 
 RATE, EXPOSURE, N = 2000.0, 2.5e-4, 8
@@ -313,3 +315,52 @@ def test_a_continuity_refit_keeps_the_verdict_on_its_crops():
     failed = _carry_crop_warnings(old, {"quality": "failed", "warnings": [shifted]})
     assert failed["quality"] == "failed" and len(failed["warnings"]) == 1
     assert _carry_crop_warnings({"quality": "good", "warnings": []}, new) == new
+
+
+def test_the_previous_frame_predicts_a_steadily_accelerating_path_in_either_order():
+    """`predicted_starts` carries a dot's last moment on at its velocity and the
+    acceleration between its end velocities: exact for constant acceleration, whichever
+    order the frame's moments came in (one candidate each way), the next frame's moments
+    in time order; a dot judged anything but good predicts nothing."""
+    t = moment_times(N)
+    period = 1.0 / (RATE * EXPOSURE)  # exposures from one frame's start to the next's
+    p0, v0, a = (
+        np.array([10.0, -5.0, 800.0]),
+        np.array([3.0, 1.0, -2.0]),
+        np.array([0.4, -0.3, 0.2]),
+    )
+
+    def motion(s):  # s in exposures from frame 0's start
+        s = np.asarray(s)[:, None]
+        return p0 + v0 * s + 0.5 * a * s**2, v0 + a * s
+
+    D, V = motion(t)
+    for flip in (False, True):
+        Dm, Vm = (D[::-1], -V[::-1]) if flip else (D, V)
+        moments = [
+            {
+                "t": float(t[i]),
+                "D_mm": Dm[i].tolist(),
+                "r_rad": [0.1, 0.2, 0.3],
+                "dD_dt_mm": Vm[i].tolist(),
+            }
+            for i in range(N)
+        ]
+        result = {"targets": [{"quality": "good", "moments": moments}]}
+        starts = predicted_starts(result, 2 * period)  # two frames on
+        assert len(starts) == 2
+        want, _ = motion(2 * period + t)
+        errs = [float(np.max(np.abs(D0 - want))) for _, D0 in starts]
+        assert min(errs) < 1e-9 and max(errs) > 1.0, errs
+        r0, _ = starts[int(np.argmin(errs))]
+        np.testing.assert_array_equal(r0, np.tile([0.1, 0.2, 0.3], (N, 1)))
+        result["targets"][0]["quality"] = "suspect"
+        assert predicted_starts(result, period) == []
+
+
+def test_processes_take_whole_runs_of_frames_in_turn():
+    frames = list(range(100, 111))
+    parts = [process_frames(frames, i, 3, chain=2) for i in range(3)]
+    assert parts == [[100, 101, 106, 107], [102, 103, 108, 109], [104, 105, 110]]
+    assert sorted(sum(parts, [])) == frames
+    assert process_frames(frames, 1, 2, chain=1) == frames[1::2]
