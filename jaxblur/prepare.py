@@ -366,7 +366,7 @@ class PreparedCapture:
 
     All problems share one crop size and one `ProblemSizes`, so they share one compiled
     fit and can be stacked for a batch. `problems` start from the streak-end path,
-    `alternatives` from its constant-depth variant (`view_start`); `problem_for` builds a
+    `alternative(k)` from its constant-depth variant (`view_start`); `problem_for` builds a
     dot's problem from any other start on the same crops, and `rebuilt` the same problems
     with another noise model or PSF search (`inits`: each dot's streak-end path).
     """
@@ -382,7 +382,7 @@ class PreparedCapture:
     gain: float | None = None
     psf_search: bool = False
     problems: list[FitProblem] = dataclasses.field(default_factory=list)
-    alternatives: list[FitProblem] = dataclasses.field(default_factory=list)
+    _alternatives: dict[int, FitProblem] = dataclasses.field(default_factory=dict, repr=False)
 
     @property
     def shapes(self) -> Shapes | None:
@@ -395,12 +395,19 @@ class PreparedCapture:
     def rebuilt(self, **changes) -> PreparedCapture:
         """The same dots, detections and starts, their problems built again with
         `changes` to `gain` and `psf_search` (`prepare_problem`)."""
-        prep = dataclasses.replace(self, **changes, problems=[], alternatives=[])
-        rig = prep.capture.rig
-        for k, (tg, (r0, D0)) in enumerate(zip(prep.targets, prep.inits, strict=True)):
+        prep = dataclasses.replace(self, **changes, problems=[], _alternatives={})
+        for k, (r0, D0) in enumerate(prep.inits):
             prep.problems.append(prep.problem_for(k, r0, D0))
-            prep.alternatives.append(prep.problem_for(k, r0, view_start(rig, tg, D0, 0)))
         return prep
+
+    def alternative(self, k: int) -> FitProblem:
+        """Dot k's problem from the constant-depth variant of its streak-end path
+        (`view_start`), built when first asked for: most dots never race from it."""
+        if k not in self._alternatives:
+            r0, D0 = self.inits[k]
+            D = view_start(self.capture.rig, self.targets[k], D0, 0)
+            self._alternatives.setdefault(k, self.problem_for(k, r0, D))
+        return self._alternatives[k]
 
     def problem_for(self, k: int, r0: np.ndarray, D0: np.ndarray) -> FitProblem:
         """Dot k's problem (same crops and sizes) from the start (r0, D0)."""

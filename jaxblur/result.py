@@ -88,6 +88,10 @@ def model_name(config: FitConfig, result: FitResult) -> str:
 
 
 def _moments(t, r, D, D_sd=None, D_cov=None, V=None, V_sd=None) -> list[dict]:
+    # Host arrays first: indexing a device array is an operation of its own, moment by moment.
+    r, D, D_sd, D_cov, V, V_sd = (
+        None if v is None else np.asarray(v) for v in (r, D, D_sd, D_cov, V, V_sd)
+    )
     out = []
     for i in range(len(t)):
         m = {

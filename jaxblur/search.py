@@ -597,7 +597,7 @@ def _race(
         if name == "ends":
             return list(enumerate(first))
         if name == "depth":
-            return [(j, prep.alternatives[k]) for j, k in enumerate(ks)]
+            return [(j, prep.alternative(k)) for j, k in enumerate(ks)]
         if name == "predicted":
             return [(j, prep.problem_for(k, *hints[k])) for j, k in enumerate(ks)]
         if name == "paired":

@@ -371,7 +371,7 @@ def test_every_start_shares_one_compiled_fit(run):
         return jax.tree.structure(q), [jax.typeof(x) for x in jax.tree.leaves(q)]
 
     others = {
-        "depth": prep.alternatives[0],
+        "depth": prep.alternative(0),
         "left view": monocular(p, 0, capture.rig),
         "right view": monocular(p, 1, capture.rig),
         "from a path": prep.problem_for(0, np.asarray(p.r0), np.asarray(p.D0) + 1.0),
@@ -418,7 +418,7 @@ def _race_log(prep, sabotage: bool):
     with `sabotage`, the race fits of every start but the two stereo ones are reported at
     10 σ (as if the view starts had all gone astray)."""
     raced = []
-    stereo = {id(prep.problems[0]), id(prep.alternatives[0])}
+    stereo = {id(prep.problems[0]), id(prep.alternative(0))}
 
     def run(ps, plan, best=None):
         best = [None] * len(ps) if best is None else best
