@@ -14,7 +14,10 @@ linking, the continuity check and its refits), and scored against truth_trajecto
 - quality: good / suspect / failed, and the good dots beyond 3× their bound.
 
 Throughput: the dots fitted per second after the first frame (which compiles), in one
-process (the search's starts in threads: dots_per_s_dot_by_dot); and, on the first seed,
+process (the search's starts in threads: dots_per_s_dot_by_dot), for each `--chains` value
+in turn (`fit_sequence(chain=)`; default 8, then 1: every frame searched alone), each scored
+as above (the per-seed rows' "chains"; the main figures are the first value's); and, on the
+first seed,
 `jaxblur fit` from the compile cache the first run filled, in one process (two threads for
 a dot's starts) and with the frames shared by two processes (`--processes 2`,
 `jax.distributed` on 127.0.0.1, one CPU device and one thread each): dots per second of

@@ -1,10 +1,12 @@
 """A stereo video in, marker trajectories out: each frame fitted, the frames linked.
 
 `fit_sequence` fits every frame of a `io.SequenceCapture` through `pipeline.fit_capture`
-(the single-pair search, unchanged) and writes each frame's result file as it is done
-(`DIR/frame_000100.json`, the single-pair contract), so an interrupted run resumes where
-it stopped. Every frame is fitted at one set of shapes (`prepare.Shapes`, probed on a few
-frames first), so the fit compiles once per run, not once per frame.
+(the single-pair search; in a run of `chain` frames each frame after the first is started
+from the paths its previous frame predicts, `predicted_starts`) and writes each frame's
+result file as it is done (`DIR/frame_000100.json`, the single-pair contract), so an
+interrupted run resumes where it stopped. Every frame is fitted at one set of shapes
+(`prepare.Shapes`, probed on a few frames first), so the fit compiles once per run, not
+once per frame.
 
 `link_sequence` then reads the frame files back (a few numbers a dot: memory does not grow
 with the images) and links them:
@@ -221,20 +223,20 @@ def _resumable(path: Path, seq: SequenceCapture, k: int, settings: dict, rig: st
     )
 
 
-def _starts_from_previous(seq, out_dir: Path, k: int, order: dict, chain: int, period: float):
+def _starts_from_previous(seq, out_dir: Path, k: int, chain: int, settings: dict, rig: str):
     """The starts that frame k's previous frame in its run predicts (`fit_sequence`), read
-    from its result file; none for a run's first frame or where that file is missing."""
-    i = order.get(int(k), 0)
+    from its result file; none for a run's first frame, or where that file is missing or
+    was not written by a complete run with these settings (`_resumable`)."""
+    frames = list(seq.frames)
+    i = frames.index(k) if k in frames else 0
     if chain <= 1 or i % chain == 0:
         return []
     prev = seq.frames[i - 1]
-    try:
-        result = json.loads(frame_path(out_dir, prev).read_text())
-    except (OSError, ValueError):
+    path = frame_path(out_dir, prev)
+    if not _resumable(path, seq, prev, settings, rig):
         return []
-    if result.get("complete") is not True:
-        return []
-    return predicted_starts(result, (int(k) - int(prev)) * period)
+    period = 1.0 / (float(seq.spec.frame_rate_hz) * float(seq.spec.exposure_s))
+    return predicted_starts(json.loads(path.read_text()), (int(k) - int(prev)) * period)
 
 
 def fit_sequence(
@@ -260,7 +262,8 @@ def fit_sequence(
     frame searched alone. The runs, not the processes, decide each frame's starts: a
     sequence shared by processes (`process_frames`) gets the same paths as one process.
 
-    `frames` (default: all of `seq.frames`) lets several processes share a sequence.
+    `frames` (default: all of `seq.frames`) lets several processes share a sequence (in
+    whole runs: `process_frames`).
     `resume`: a frame whose file exists, complete and with the same settings, calibration
     and timing, is kept as it is. A frame that cannot be read (missing, unreadable, another
     size) is reported in the returned `SequenceRun.skipped` and the run goes on. `shapes`
@@ -286,8 +289,6 @@ def fit_sequence(
     shapes = shapes if shapes is not None else probe_shapes(seq, settings, todo)
     run.shapes = shapes
     link = LinkSettings() if link is None else link
-    order = {int(k): i for i, k in enumerate(seq.frames)}
-    period = 1.0 / (float(seq.spec.frame_rate_hz) * float(seq.spec.exposure_s))
     c_first = None
     for k in todo:
         done = len(run.fitted) + len(run.resumed) + len(run.skipped) + 1
@@ -305,7 +306,7 @@ def fit_sequence(
             if event.stage == "compiling" and event.shapes is not None:
                 used.append(event.shapes)
 
-        starts = _starts_from_previous(seq, out_dir, k, order, chain, period)
+        starts = _starts_from_previous(seq, out_dir, k, chain, wanted, rig)
         try:
             fitted, skipped = fit_capture(
                 cap,
