@@ -831,8 +831,13 @@ def search_dots(
         for j, r, p, name in zip(bad, more, more_problem, more_name, strict=True):
             best[j], best_problem[j], best_name[j] = r, p, name
     # A predicted start's attitude is that of a fit that went through this check (its
-    # frame's, or the frame that predicted it): a mirrored race would only confirm it.
-    predicted = {j for j, name in enumerate(best_name) if name == "predicted"}
+    # frame's, or the frame that predicted it): where its fit explains the dot, a mirrored
+    # race would only confirm it.
+    predicted = {
+        j
+        for j, name in enumerate(best_name)
+        if name == "predicted" and not _fits_badly(best[j], search)
+    }
     mirrored = _mirrored(prep, ks, best, search, skip=predicted)
     if mirrored:
         js, ps = zip(*mirrored, strict=True)
