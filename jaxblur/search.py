@@ -813,23 +813,9 @@ def search_dots(
         if search.starts == "views"
         else []
     )
-    if bad:
-        # The stereo starts, for the dots that neither view start fits (a monocular fit
-        # gone astray in both views); no warning: the result is judged on its own.
-        more, more_problem, more_name = _race(
-            prep,
-            [ks[j] for j in bad],
-            run,
-            plan,
-            ("ends", "depth"),
-            search,
-            workers,
-            best=[best[j] for j in bad],
-            best_problem=[best_problem[j] for j in bad],
-            best_name=[best_name[j] for j in bad],
-        )
-        for j, r, p, name in zip(bad, more, more_problem, more_name, strict=True):
-            best[j], best_problem[j], best_name[j] = r, p, name
+    # The stereo starts, for the dots that neither view start fits (a monocular fit gone
+    # astray in both views); no warning: the result is judged on its own.
+    race(bad, ("ends", "depth"), True)
     # A predicted start's attitude is that of a fit that went through this check (its
     # frame's, or the frame that predicted it): where its fit explains the dot, a mirrored
     # race would only confirm it.

@@ -206,21 +206,22 @@ def _frame_info(seq: SequenceCapture, k: int, linked: bool = False) -> dict:
     }
 
 
-def _resumable(path: Path, seq: SequenceCapture, k: int, settings: dict, rig: str) -> bool:
-    """Whether frame k's existing result was written by a complete run with these settings,
-    this calibration and this sequence's timing."""
+def _resumable(path: Path, seq: SequenceCapture, k: int, settings: dict, rig: str) -> dict | None:
+    """Frame k's existing result where it was written by a complete run with these
+    settings, this calibration and this sequence's timing; else None."""
     try:
         old = json.loads(path.read_text())
     except (OSError, ValueError):
-        return False
+        return None
     info = old.get("sequence") or {}
     want = _frame_info(seq, k)
-    return (
+    same = (
         old.get("complete") is True
         and old.get("settings") == settings
         and old.get("calibration_sha256") == rig
         and all(info.get(key) == want[key] for key in ("frame", "frame_rate_hz", "exposure_s"))
     )
+    return old if same else None
 
 
 def _starts_from_previous(seq, out_dir: Path, k: int, chain: int, settings: dict, rig: str):
@@ -232,11 +233,11 @@ def _starts_from_previous(seq, out_dir: Path, k: int, chain: int, settings: dict
     if chain <= 1 or i % chain == 0:
         return []
     prev = seq.frames[i - 1]
-    path = frame_path(out_dir, prev)
-    if not _resumable(path, seq, prev, settings, rig):
+    result = _resumable(frame_path(out_dir, prev), seq, prev, settings, rig)
+    if result is None:
         return []
     period = 1.0 / (float(seq.spec.frame_rate_hz) * float(seq.spec.exposure_s))
-    return predicted_starts(json.loads(path.read_text()), (int(k) - int(prev)) * period)
+    return predicted_starts(result, (int(k) - int(prev)) * period)
 
 
 def fit_sequence(
@@ -281,7 +282,7 @@ def fit_sequence(
     todo = []
     for k in frames:
         if resume and frame_path(out_dir, k).is_file():
-            if _resumable(frame_path(out_dir, k), seq, k, wanted, rig):
+            if _resumable(frame_path(out_dir, k), seq, k, wanted, rig) is not None:
                 run.resumed.append(k)
                 on_frame(FrameEvent("resumed", k, len(run.resumed), len(frames)))
                 continue
