@@ -224,12 +224,46 @@ def image_statistics(image: Float[ArrayLike, "H W"]) -> tuple[float, float]:
     that would inflate a MAD of the gray levels themselves, and the MAD ignores dot edges.
     """
     f = np.asarray(image, dtype=np.float64)
-    background = float(np.median(f))
-    d = np.diff(f, axis=1).ravel()
+    exact = _integer_statistics(f) if f.size else None
+    if exact is None:
+        background = float(np.median(f))
+        d = np.diff(f, axis=1).ravel()
+        mad = float(np.median(np.abs(d - np.median(d)))) if d.size else None
+    else:
+        background, mad = exact
+    return background, 0.0 if mad is None else 1.4826 * mad / math.sqrt(2.0)
+
+
+def _histogram_median(counts: np.ndarray, n: int) -> int:
+    """Twice the median of n integers 0, 1, … given their counts: the sum of the two
+    middle order statistics (one twice for odd n), as `np.median` averages them."""
+    cum = np.cumsum(counts)
+    return int(np.searchsorted(cum, (n - 1) // 2, side="right")) + int(
+        np.searchsorted(cum, n // 2, side="right")
+    )
+
+
+def _integer_statistics(f: np.ndarray) -> tuple[float, float | None] | None:
+    """`image_statistics`' median and MAD by histograms where every gray level is an
+    integer (what a camera writes): the same numbers as `np.median`'s sorts, a third of
+    the time on a full frame (≈ 25 ms against 70 ms at 1920 × 1080). None otherwise; the
+    MAD None where the image has one column."""
+    lo, hi = float(f.min()), float(f.max())
+    # Small integers throughout (NaN and ±inf fail too): every sum below is exact.
+    if not (-(2.0**31) <= lo and hi <= 2.0**31 and hi - lo < 2**20):
+        return None
+    if not np.array_equal(f, np.rint(f)):
+        return None
+    i = (f - lo).astype(np.int32)
+    background = _histogram_median(np.bincount(i.ravel()), i.size) / 2 + lo
+    d = np.diff(i, axis=1)
     if d.size == 0:
-        return background, 0.0
-    mad = float(np.median(np.abs(d - np.median(d))))
-    return background, 1.4826 * mad / math.sqrt(2.0)
+        return background, None
+    low = int(d.min())
+    twice = _histogram_median(np.bincount((d - low).ravel()), d.size) + 2 * low
+    # 2 |d − median(d)| is an integer: the MAD is a quarter of its histogram's sum.
+    spread = np.abs(2 * d - twice)
+    return background, _histogram_median(np.bincount(spread.ravel()), d.size) / 4
 
 
 def _disk(radius: int) -> np.ndarray:

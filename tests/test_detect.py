@@ -22,6 +22,7 @@ from jaxblur.detect import (
     epipolar_distance,
     essential_matrix,
     find_targets,
+    image_statistics,
     initial_path,
 )
 from jaxblur.metrics import path_error
@@ -182,6 +183,34 @@ def test_dark_polarity():
     assert detect_blobs(img, "bright") == []
     with pytest.raises(ValueError, match="polarity"):
         detect_blobs(img, "grey")
+
+
+def _median_statistics(f):
+    # The definition, by NumPy's sorts: the median level and 1.4826 MAD / √2 of the
+    # horizontal differences.
+    f = np.asarray(f, dtype=np.float64)
+    d = np.diff(f, axis=1).ravel()
+    mad = np.median(np.abs(d - np.median(d))) if d.size else 0.0
+    return float(np.median(f)), 1.4826 * float(mad) / math.sqrt(2.0)
+
+
+@pytest.mark.parametrize("top", [1, 255, 4095, 65535])
+def test_image_statistics_equal_numpys_medians(top):
+    """Integer gray levels take histograms, others NumPy's medians: the same numbers to
+    the bit, odd and even pixel counts, one column, negative levels, fractions."""
+    rng = np.random.default_rng(top)
+    for trial in range(200):
+        H, W = (int(x) for x in rng.integers(1, 24, 2))
+        f = rng.integers(0, top + 1, (H, W)).astype(np.float64)
+        if trial % 3 == 1:
+            f = np.round(rng.normal(20.0, 2.0, (H, W))) - 30.0
+        if trial % 5 == 2:
+            f = f + 0.5  # not integers
+        assert image_statistics(f) == _median_statistics(f), (top, trial)
+    img = _noisy(np.full((120, 160), 20.0), 2.0, seed=1)  # uint8
+    got = image_statistics(img)
+    assert got == _median_statistics(img)
+    assert got[0] == 20.0 and abs(got[1] - 2.0) < 0.2
 
 
 def test_noise_only_has_no_blobs():
