@@ -8,6 +8,8 @@ sub-sample path and photometry, whatever path model it kept) on a problem's crop
 
 from __future__ import annotations
 
+import collections
+import threading
 from typing import NamedTuple
 
 import cv2
@@ -35,13 +37,33 @@ __all__ = [
 def model_images(problem: FitProblem, result: FitResult):
     """(camera, model image, weighted-pixel mask) of each camera with weighted pixels: the
     model of the fit `result` (its sub-sample path and photometry, whatever path model it
-    kept) on `problem`'s crops."""
+    kept) on `problem`'s crops. Read-only arrays."""
+    key = (problem, result.r_sub, result.D_sub, result.photometry)
+    with _lock:
+        for entry in _recent:
+            if all(a is b for a, b in zip(entry[0], key, strict=True)):
+                return iter(entry[1])
+    images = []
     for c in range(2):
         keep = np.asarray(problem.weight[c]) > 0
         if not np.any(keep):
             continue
         cov = coverage(problem.crops[c], problem.target, result.r_sub, result.D_sub)
-        yield c, np.asarray(Photometry(*result.photometry[c]).apply(cov, PSF_RADIUS)), keep
+        m = np.asarray(Photometry(*result.photometry[c]).apply(cov, PSF_RADIUS))
+        for a in (m, keep):
+            a.flags.writeable = False
+        images.append((c, m, keep))
+    with _lock:
+        _recent.appendleft((key, images))
+    return iter(images)
+
+
+# The same fit's model is asked for by several checks in turn (the search's loop and
+# rival tests, the verdict, the shot-noise gain): the last few, by the identity of the
+# problem and of the result's path and photometry arrays (kept alive here, so an identity
+# is never another object's).
+_recent: collections.deque = collections.deque(maxlen=8)
+_lock = threading.Lock()
 
 
 def shot_gain(problem: FitProblem, result: FitResult) -> tuple[float, float]:
