@@ -228,8 +228,7 @@ def _starts_from_previous(seq, out_dir: Path, k: int, chain: int, settings: dict
     """The starts that frame k's previous frame in its run predicts (`fit_sequence`), read
     from its result file; none for a run's first frame, or where that file is missing or
     was not written by a complete run with these settings (`_resumable`)."""
-    frames = list(seq.frames)
-    i = frames.index(k) if k in frames else 0
+    i = seq.frames.index(k) if k in seq.frames else 0
     if chain <= 1 or i % chain == 0:
         return []
     prev = seq.frames[i - 1]
