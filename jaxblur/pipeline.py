@@ -36,7 +36,7 @@ from .prepare import PreparedCapture, Shapes, prepare_capture
 from .result import FittedTarget, model_name
 from .search import Plan, SearchSettings, as_batch, one_by_one, search_dots
 
-__all__ = ["Settings", "DotEvent", "fit_capture", "nearest_starts", "refit_dot"]
+__all__ = ["Settings", "DotEvent", "fit_capture", "prepared_for", "nearest_starts", "refit_dot"]
 
 logger = logging.getLogger("jaxblur")
 
@@ -352,6 +352,18 @@ def nearest_starts(
     return out
 
 
+def prepared_for(
+    capture: Capture, settings: Settings, shapes: Shapes | None = None
+) -> PreparedCapture:
+    """The capture's dots detected and their problems built as `fit_capture` fits them
+    (`prepare.prepare_capture` with `settings`' fit configuration, moments and, unless it
+    is "auto", gain)."""
+    gain = None if settings.gain == "auto" else settings.gain
+    return prepare_capture(
+        capture, settings.fit, moments=settings.moments, gain=gain, shapes=shapes
+    )
+
+
 def fit_capture(
     capture: Capture,
     settings: Settings | None = None,
@@ -361,6 +373,7 @@ def fit_capture(
     starts: Sequence[tuple[np.ndarray, np.ndarray]] = (),
     gate_mm: float = 5.0,
     gate_paths: float = 1.0,
+    prepared: PreparedCapture | None = None,
 ) -> tuple[list[FittedTarget], list[dict]]:
     """Detect, match and fit every dot of a capture. Returns (fitted dots, skipped dots
     with their reasons).
@@ -387,6 +400,8 @@ def fit_capture(
     a sequence's previous frame predicts them (`sequence.predicted_starts`): a dot within
     the gate of one (`nearest_starts`) is fitted from it first, and searched from the
     usual starts only where that fit is bad (`search.search_dots`).
+    `prepared`: this capture already detected and prepared, as this function would
+    (`prepared_for`), e.g. by a sequence's fit reading the next frame ahead.
     """
     settings = Settings() if settings is None else settings
     on_dot = on_dot or (lambda event: None)
@@ -398,13 +413,12 @@ def fit_capture(
             stacklevel=2,
         )
     auto = settings.gain == "auto"
-    prep = prepare_capture(
-        capture,
-        settings.fit,
-        moments=settings.moments,
-        gain=None if auto else settings.gain,
-        shapes=shapes,
-    )
+    if prepared is None:
+        prep = prepared_for(capture, settings, shapes)
+    elif prepared.capture is not capture:
+        raise ValueError("fit_capture(prepared=) holds another capture than the one to fit")
+    else:
+        prep = prepared
     hints = nearest_starts(prep, starts, gate_mm, gate_paths)
     fitted = _fit_pass(prep, settings, on_dot, hints)
     if auto and fitted:

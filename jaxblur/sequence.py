@@ -32,10 +32,12 @@ moment, with velocities from the path model's derivative (`FitResult.V`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -46,7 +48,7 @@ from ._config import compile_count
 from .detect import DetectionError
 from .formats import TRAJECTORY_COLUMNS
 from .io import FrameError, SequenceCapture, write_csv, write_result
-from .pipeline import Settings, fit_capture, refit_dot
+from .pipeline import Settings, fit_capture, prepared_for, refit_dot
 from .prepare import Shapes, prepare_capture
 from .result import result_dict, rig_hash, settings_dict, target_dict
 
@@ -152,15 +154,20 @@ def probe_shapes(
     pick = sorted(
         {frames[int(i)] for i in np.linspace(0, len(frames) - 1, min(probes, len(frames)))}
     )
-    shapes = None
-    for k in pick:
+
+    def probe(k: int) -> Shapes | None:
         try:
             cap = seq.frame(k)
-            prep = prepare_capture(cap, settings.fit, moments=settings.moments, build=False)
+            return prepare_capture(cap, settings.fit, moments=settings.moments, build=False).shapes
         except (FrameError, DetectionError):
-            continue
-        own = prep.shapes
-        shapes = own if shapes is None else (shapes.union(own) if own is not None else shapes)
+            return None
+
+    # Two frames at a time: reading and detection run mostly outside the GIL.
+    with ThreadPoolExecutor(2, thread_name_prefix="jaxblur-probe") as pool:
+        probed = list(pool.map(probe, pick))
+    shapes = None
+    for own in probed:
+        shapes = own if shapes is None else shapes.union(own)
     return shapes
 
 
@@ -239,6 +246,17 @@ def _starts_from_previous(seq, out_dir: Path, k: int, chain: int, settings: dict
     return predicted_starts(result, (int(k) - int(prev)) * period)
 
 
+def _read_frame(seq: SequenceCapture, k: int, settings: Settings, shapes: Shapes | None):
+    """Frame k read, and its dots detected and prepared as `fit_capture` fits them at
+    `shapes`; in place of the preparation, the `DetectionError` of a frame without dots.
+    A frame that cannot be read raises its `FrameError`."""
+    cap = seq.frame(k)
+    try:
+        return cap, prepared_for(cap, settings, shapes)
+    except DetectionError as err:
+        return cap, err
+
+
 def fit_sequence(
     seq: SequenceCapture,
     out_dir: str | Path,
@@ -250,6 +268,7 @@ def fit_sequence(
     shapes: Shapes | None = None,
     chain: int = 8,
     link: LinkSettings | None = None,
+    read_ahead: bool = True,
 ) -> SequenceRun:
     """Fit frames of a sequence, one result file per frame (`frame_path`), written
     atomically as each frame is done.
@@ -268,7 +287,9 @@ def fit_sequence(
     and timing, is kept as it is. A frame that cannot be read (missing, unreadable, another
     size) is reported in the returned `SequenceRun.skipped` and the run goes on. `shapes`
     (default: `probe_shapes`) are the crop size and sizes every frame is fitted at, grown
-    where a frame needs more (one more compilation, logged)."""
+    where a frame needs more (one more compilation, logged). `read_ahead`: read, detect
+    and prepare the next frame in a thread while one fits (the same files; one frame more
+    in memory)."""
     settings = Settings() if settings is None else settings
     on_frame = on_frame or (lambda event: None)
     frames = list(seq.frames if frames is None else frames)
@@ -290,60 +311,80 @@ def fit_sequence(
     run.shapes = shapes
     link = LinkSettings() if link is None else link
     c_first = None
-    for k in todo:
-        done = len(run.fitted) + len(run.resumed) + len(run.skipped) + 1
-        c_k, t_k = compile_count(), time.perf_counter()
-        try:
-            cap = seq.frame(k)
-        except FrameError as err:
-            run.skipped.append({"frame": int(k), "reason": str(err)})
-            logger.warning("frame %d skipped: %s", k, err)
-            on_frame(FrameEvent("skipped", k, done, len(frames), note=str(err)))
-            continue
-        used: list[Shapes] = []
+    # The next frame is read, detected and prepared in a thread while this one fits: the
+    # fit keeps little more than one core busy, and reading and detection (OpenCV, NumPy)
+    # run mostly outside the GIL. It is used where it was prepared at this frame's shapes.
+    ahead = ThreadPoolExecutor(1, thread_name_prefix="jaxblur-read-ahead")
+    pending: tuple[int, Shapes | None, Future] | None = None
+    try:
+        for i, k in enumerate(todo):
+            done = len(run.fitted) + len(run.resumed) + len(run.skipped) + 1
+            c_k, t_k = compile_count(), time.perf_counter()
+            if pending is not None and pending[:2] == (k, shapes):
+                read = pending[2].result
+            else:
+                read = functools.partial(_read_frame, seq, k, settings, shapes)
+            pending = None
+            if read_ahead and i + 1 < len(todo):
+                nxt = todo[i + 1]
+                pending = (nxt, shapes, ahead.submit(_read_frame, seq, nxt, settings, shapes))
+            try:
+                cap, prep = read()
+            except FrameError as err:
+                run.skipped.append({"frame": int(k), "reason": str(err)})
+                logger.warning("frame %d skipped: %s", k, err)
+                on_frame(FrameEvent("skipped", k, done, len(frames), note=str(err)))
+                continue
+            used: list[Shapes] = []
 
-        def on_dot(event, used=used):
-            if event.stage == "compiling" and event.shapes is not None:
-                used.append(event.shapes)
+            def on_dot(event, used=used):
+                if event.stage == "compiling" and event.shapes is not None:
+                    used.append(event.shapes)
 
-        starts = _starts_from_previous(seq, out_dir, k, chain, wanted, rig)
-        try:
-            fitted, skipped = fit_capture(
-                cap,
-                settings,
-                on_dot=on_dot,
-                shapes=shapes,
-                starts=starts,
-                gate_mm=link.gate_mm,
-                gate_paths=link.gate_paths,
+            starts = _starts_from_previous(seq, out_dir, k, chain, wanted, rig)
+            try:
+                if isinstance(prep, DetectionError):
+                    raise prep
+                fitted, skipped = fit_capture(
+                    cap,
+                    settings,
+                    on_dot=on_dot,
+                    shapes=shapes,
+                    starts=starts,
+                    gate_mm=link.gate_mm,
+                    gate_paths=link.gate_paths,
+                    prepared=prep,
+                )
+            except DetectionError as err:
+                # No dot found or matched in this frame (markers out of view, a dark
+                # frame): a frame with nothing to fit, written as such, not the end of
+                # the run.
+                logger.warning("frame %d: %s", k, err)
+                fitted, skipped = [], [{"reason": str(err)}]
+            if used and used[0] != shapes:
+                # A frame that needs more than the probed frames did: the later frames
+                # keep the larger shapes, so this costs one compilation, not one a frame.
+                logger.info("frame %d needs larger shapes (%s): the fit compiles again", k, used[0])
+                shapes = used[0]
+                run.shapes = shapes
+            result = result_dict(cap, fitted, skipped, settings, sequence=_frame_info(seq, k))
+            write_result(frame_path(out_dir, k), result)
+            run.fitted.append(k)
+            if c_first is None:
+                c_first = compile_count()
+            on_frame(
+                FrameEvent(
+                    "fitted",
+                    k,
+                    done,
+                    len(frames),
+                    dots=len(fitted),
+                    seconds=time.perf_counter() - t_k,
+                    compiled=compile_count() - c_k,
+                )
             )
-        except DetectionError as err:
-            # No dot found or matched in this frame (markers out of view, a dark frame):
-            # a frame with nothing to fit, written as such, not the end of the run.
-            logger.warning("frame %d: %s", k, err)
-            fitted, skipped = [], [{"reason": str(err)}]
-        if used and used[0] != shapes:
-            # A frame that needs more than the probed frames did: the later frames keep
-            # the larger shapes, so this costs one compilation, not one a frame.
-            logger.info("frame %d needs larger shapes (%s): the fit compiles again", k, used[0])
-            shapes = used[0]
-            run.shapes = shapes
-        result = result_dict(cap, fitted, skipped, settings, sequence=_frame_info(seq, k))
-        write_result(frame_path(out_dir, k), result)
-        run.fitted.append(k)
-        if c_first is None:
-            c_first = compile_count()
-        on_frame(
-            FrameEvent(
-                "fitted",
-                k,
-                done,
-                len(frames),
-                dots=len(fitted),
-                seconds=time.perf_counter() - t_k,
-                compiled=compile_count() - c_k,
-            )
-        )
+    finally:
+        ahead.shutdown(wait=True, cancel_futures=True)
     run.compile_count = compile_count() - c0
     run.compiles_after_first = 0 if c_first is None else compile_count() - c_first
     run.seconds = time.perf_counter() - t0

@@ -413,6 +413,16 @@ def test_no_dot_found_names_the_image(run, tmp_path):
         fit_capture(load_capture(folder))
 
 
+def test_a_preparation_of_another_capture_is_refused(run):
+    """`fit_capture(prepared=)` (a sequence reads its next frame ahead, `prepared_for`)
+    fits only a preparation of the capture it is given, the same object."""
+    folder, _, capture, _, _, _ = run
+    prep = pipeline.prepared_for(capture, Settings())
+    assert prep.capture is capture and len(prep.problems) == N_TARGETS
+    with pytest.raises(ValueError, match="prepared=.*another capture"):
+        fit_capture(load_capture(folder), prepared=prep)
+
+
 def _race_log(prep, sabotage: bool):
     """`fit_dots` on dot 0 with `solve`, logging the problems each race fit started from;
     with `sabotage`, the race fits of every start but the two stereo ones are reported at

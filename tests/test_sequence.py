@@ -238,14 +238,27 @@ def test_bad_sequences_name_the_key_before_any_fit(sequence, tmp_path):
     assert s.frame(1).left.shape == (1080, 1920)
 
 
-def test_a_frame_without_dots_is_written_empty_and_the_run_goes_on(sequence, tmp_path):
+def test_a_frame_without_dots_is_written_empty_and_the_run_goes_on(sequence, tmp_path, monkeypatch):
     """A frame whose markers are out of view (here: blank images) has nothing to fit: its
-    file lists why, and the frames around it are fitted and linked."""
+    file lists why, and the frames around it are fitted and linked. Each frame after the
+    first is read and detected ahead, in a thread, while the one before it fits (the
+    blank frame's `DetectionError` too)."""
     import shutil
+    import threading
 
     import cv2
 
+    from jaxblur.io import SequenceCapture
     from jaxblur.sequence import finish_sequence, fit_sequence, frame_path
+
+    readers = []
+    frame = SequenceCapture.frame
+
+    def logged(self, k):
+        readers.append((k, threading.current_thread().name))
+        return frame(self, k)
+
+    monkeypatch.setattr(SequenceCapture, "frame", logged)
 
     _, seq, _, _, _ = sequence
     folder = tmp_path / "blank"
@@ -259,6 +272,8 @@ def test_a_frame_without_dots_is_written_empty_and_the_run_goes_on(sequence, tmp
     s = load_sequence(folder)
     out = tmp_path / "out"
     run = fit_sequence(s, out)
+    fitting = sorted((k, who.split("_")[0]) for k, who in readers if "probe" not in who)
+    assert fitting == [(0, "MainThread"), (1, "jaxblur-read-ahead"), (2, "jaxblur-read-ahead")]
     assert run.fitted == [0, 1, 2] and not run.skipped
     empty = json.loads(frame_path(out, 1).read_text())
     assert empty["targets"] == [] and "no bright dot found" in empty["skipped"][0]["reason"]
