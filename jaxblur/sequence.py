@@ -6,7 +6,7 @@ from the paths its previous frame predicts, `predicted_starts`) and writes each 
 result file as it is done (`DIR/frame_000100.json`, the single-pair contract), so an
 interrupted run resumes where it stopped. Every frame is fitted at one set of shapes
 (`prepare.Shapes`, probed on a few frames first), so the fit compiles once per run, not
-once per frame.
+once per frame; while a frame fits, the next one is read, detected and prepared in a thread.
 
 `link_sequence` then reads the frame files back (a few numbers a dot: memory does not grow
 with the images) and links them:
