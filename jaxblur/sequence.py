@@ -32,7 +32,6 @@ moment, with velocities from the path model's derivative (`FitResult.V`).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import logging
 import time
@@ -320,16 +319,15 @@ def fit_sequence(
         for i, k in enumerate(todo):
             done = len(run.fitted) + len(run.resumed) + len(run.skipped) + 1
             c_k, t_k = compile_count(), time.perf_counter()
-            if pending is not None and pending[:2] == (k, shapes):
-                read = pending[2].result
-            else:
-                read = functools.partial(_read_frame, seq, k, settings, shapes)
+            ready = pending[2] if pending is not None and pending[:2] == (k, shapes) else None
             pending = None
             if read_ahead and i + 1 < len(todo):
                 nxt = todo[i + 1]
                 pending = (nxt, shapes, ahead.submit(_read_frame, seq, nxt, settings, shapes))
             try:
-                cap, prep = read()
+                cap, prep = (
+                    ready.result() if ready is not None else _read_frame(seq, k, settings, shapes)
+                )
             except FrameError as err:
                 run.skipped.append({"frame": int(k), "reason": str(err)})
                 logger.warning("frame %d skipped: %s", k, err)
